@@ -1,0 +1,80 @@
+"""The Markdown results page (``docs/results.md``), written by ``a2pm results``."""
+
+from __future__ import annotations
+
+import datetime
+import os
+import platform
+from collections import defaultdict
+from pathlib import Path
+
+import torch
+
+from .report import format_table, summary_table
+
+__all__ = ["write_results_page", "render_results_page"]
+
+#: the per-pair figure shown side by side for every matcher, by kind
+_PAIR_KEY = {"pose": "err_pose", "rectified": "err_pose", "homography": None, "fundamental": "epi_px"}
+
+
+def _per_pair_table(results: list[dict]) -> str:
+    kind = results[0]["kind"]
+    key = _PAIR_KEY[kind]
+    headers = ["pair"] + [f"{r['matcher']}@{r['size']}" for r in results]
+    rows = []
+    for i, p in enumerate(results[0]["pairs"]):
+        k = key or ("transfer_px" if "transfer_px" in p else "corner_px")
+        rows.append([p["id"]] + [r["pairs"][i].get(k) for r in results])
+    what = {"err_pose": "pose error (deg, max of R and t)", "epi_px": "median epipolar distance (px)",
+            None: "median transfer error / mean corner error (px)"}[key]
+    return f"Per pair: {what}; `inf` = no model found.\n\n" + format_table(headers, rows, True)
+
+
+def _by_source_table(results: list[dict]) -> str:
+    sources = results[0]["summary"].get("by_source")
+    if not sources:
+        return ""
+    headers = ["source", "matcher", "pairs", "AUC@5", "AUC@10", "AUC@20", "|dy|<1px %"]
+    rows = [[s, r["matcher"], r["summary"]["by_source"][s]["n_pairs"],
+             *(r["summary"]["by_source"][s].get(k) for k in ("auc5", "auc10", "auc20", "share_dy_lt1"))]
+            for s in sources for r in results]
+    return format_table(headers, rows, True)
+
+
+def render_results_page(results: list[dict], command: str) -> str:
+    by_set: dict[str, list[dict]] = defaultdict(list)
+    for r in results:
+        by_set[r["data"]].append(r)
+    today = datetime.date.today().isoformat()
+    lines = [
+        "# Results", "",
+        f"Generated on {today} by `{command}` on {platform.machine()} with "
+        f"{os.cpu_count()} CPU cores, torch {torch.__version__}"
+        f"{' (CUDA)' if torch.cuda.is_available() else ' (CPU)'}.", "",
+        "Protocol (`../shared/data/README.md`): each image resized so that its longer side is "
+        "`size` pixels, K scaled with it; essential matrix with MAGSAC++ (0.5 px / mean focal, "
+        "confidence 0.99999, 10000 iterations) and `recoverPose`; pose error = max(R, t direction) "
+        "in degrees; AUC of the error curve at 5/10/20 degrees. AUCs and shares are percent. "
+        "Homographies (3 px) and fundamental matrices (1 px) with MAGSAC++ in the resized frame, "
+        "judged in the original frame. `ms/pair` times the point matching alone (images decoded, "
+        "models warm).", "",
+    ]
+    for data, rs in by_set.items():
+        name = Path(data).name
+        lines += [f"## {name} ({rs[0]['kind']}, {rs[0]['n_pairs']} pairs)", "",
+                  summary_table(rs, markdown=True), ""]
+        by_source = _by_source_table(rs)
+        if by_source:
+            lines += ["By source:", "", by_source, ""]
+        lines += ["<details><summary>Per-pair errors</summary>", "", _per_pair_table(rs), "",
+                  "</details>", ""]
+    return "\n".join(lines)
+
+
+def write_results_page(path: str | Path, results: list[dict], command: str) -> None:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(render_results_page(results, command) + "\n")
+    os.replace(tmp, path)

@@ -1,0 +1,204 @@
+"""Two-view geometry: relative pose, fundamental matrix, homography, errors, AUC.
+
+Robust estimation uses MAGSAC++ (OpenCV ``USAC_MAGSAC``).  Conventions: points
+are ``N x 2`` pixel arrays; a pose (R, t) maps camera-0 coordinates to camera 1,
+``X1 = R X0 + t`` with ``|t| = 1``, exactly what ``cv2.recoverPose`` estimates.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from .errors import InputError
+
+__all__ = [
+    "Pose", "check_intrinsics", "estimate_pose", "estimate_fundamental", "estimate_homography",
+    "sampson_distance", "symmetric_epipolar_distance", "fundamental_from_pose",
+    "rotation_error_deg", "translation_error_deg", "pose_error_deg", "pose_auc",
+    "scale_intrinsics",
+]
+
+# SPEC.md section 7: MAGSAC++, 0.5 px / mean focal length, confidence 0.99999, 10000 iterations
+POSE_THRESHOLD_PX = 0.5
+POSE_CONFIDENCE = 0.99999
+POSE_MAX_ITERS = 10000
+MIN_MATCHES = 5
+
+
+@dataclass(frozen=True)
+class Pose:
+    """A relative pose: ``X1 = R X0 + t``; ``inliers`` is a boolean mask over the matches."""
+
+    R: np.ndarray
+    t: np.ndarray
+    inliers: np.ndarray
+
+    @property
+    def n_inliers(self) -> int:
+        return int(self.inliers.sum())
+
+
+def _points(p, field: str) -> np.ndarray:
+    arr = np.asarray(p, dtype=np.float64)
+    if arr.ndim != 2 or arr.shape[1] != 2:
+        raise InputError(f"{field} must be an N x 2 array, got shape {arr.shape}", field=field)
+    if not np.isfinite(arr).all():
+        raise InputError(f"{field} holds non-finite coordinates", field=field)
+    return arr
+
+
+def check_intrinsics(K, field: str = "K") -> np.ndarray:
+    """Validate a 3x3 camera matrix: finite, invertible, positive focal lengths."""
+    try:
+        K = np.asarray(K, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise InputError(f"{field} must be a 3x3 matrix of numbers", field=field) from None
+    if K.shape != (3, 3):
+        raise InputError(f"{field} must be a 3x3 matrix, got shape {K.shape}", field=field)
+    if not np.isfinite(K).all():
+        raise InputError(f"{field} holds non-finite values", field=field)
+    if K[0, 0] <= 0 or K[1, 1] <= 0 or abs(np.linalg.det(K)) < 1e-12:
+        raise InputError(f"{field} is singular or has a non-positive focal length", field=field)
+    return K
+
+
+def scale_intrinsics(K: np.ndarray, scale) -> np.ndarray:
+    """K for the image resized by ``scale = (sx, sy)`` (pixel centres kept consistent)."""
+    sx, sy = scale
+    S = np.diag([sx, sy, 1.0])
+    # pixel-centre convention: u' + 0.5 = (u + 0.5) * s
+    S[0, 2], S[1, 2] = 0.5 * sx - 0.5, 0.5 * sy - 0.5
+    return S @ np.asarray(K, dtype=np.float64)
+
+
+def estimate_pose(points0, points1, K0, K1, threshold_px: float = POSE_THRESHOLD_PX,
+                  confidence: float = POSE_CONFIDENCE, max_iters: int = POSE_MAX_ITERS) -> Pose | None:
+    """Relative pose from matches: essential matrix with MAGSAC++ then ``recoverPose``.
+
+    Returns None when there are too few matches or no model is found.
+    """
+    p0, p1 = _points(points0, "points0"), _points(points1, "points1")
+    K0, K1 = check_intrinsics(K0, "K0"), check_intrinsics(K1, "K1")
+    if len(p0) != len(p1):
+        raise InputError("points0 and points1 must have the same length", field="points1")
+    if len(p0) < MIN_MATCHES:
+        return None
+    n0 = (p0 - K0[[0, 1], [2, 2]]) / K0[[0, 1], [0, 1]]
+    n1 = (p1 - K1[[0, 1], [2, 2]]) / K1[[0, 1], [0, 1]]
+    thr = threshold_px / np.mean([K0[0, 0], K0[1, 1], K1[0, 0], K1[1, 1]])
+    E, mask = cv2.findEssentialMat(n0, n1, np.eye(3), method=cv2.USAC_MAGSAC, prob=confidence,
+                                   threshold=thr, maxIters=max_iters)
+    if E is None or mask is None:
+        return None
+    best = None
+    for k in range(len(E) // 3):  # some estimators return several stacked solutions
+        n, R, t, pose_mask = cv2.recoverPose(E[3 * k:3 * k + 3], n0, n1, np.eye(3), 1e9,
+                                             mask=mask.copy())[:4]
+        if best is None or n > best[0]:
+            best = (n, R, t.ravel(), pose_mask.ravel() > 0)
+    if best is None or best[0] == 0:
+        return None
+    return Pose(R=best[1], t=best[2] / np.linalg.norm(best[2]), inliers=best[3])
+
+
+def estimate_fundamental(points0, points1, threshold_px: float = 1.0, confidence: float = 0.99999,
+                         max_iters: int = 10000):
+    """Fundamental matrix with MAGSAC++; returns (F, inlier mask) or (None, None)."""
+    p0, p1 = _points(points0, "points0"), _points(points1, "points1")
+    if len(p0) < 8:
+        return None, None
+    F, mask = cv2.findFundamentalMat(p0, p1, cv2.USAC_MAGSAC, threshold_px, confidence, max_iters)
+    if F is None or F.shape != (3, 3):
+        return None, None
+    return F, mask.ravel() > 0
+
+
+def estimate_homography(points0, points1, threshold_px: float = 3.0, confidence: float = 0.99999,
+                        max_iters: int = 10000):
+    """Homography ``x1 ~ H x0`` with MAGSAC++; returns (H, inlier mask) or (None, None)."""
+    p0, p1 = _points(points0, "points0"), _points(points1, "points1")
+    if len(p0) < 4:
+        return None, None
+    H, mask = cv2.findHomography(p0, p1, cv2.USAC_MAGSAC, threshold_px, maxIters=max_iters,
+                                 confidence=confidence)
+    if H is None:
+        return None, None
+    return H, mask.ravel() > 0
+
+
+def _homogeneous(p: np.ndarray) -> np.ndarray:
+    return np.concatenate([p, np.ones((len(p), 1))], axis=1)
+
+
+def sampson_distance(F, points0, points1) -> np.ndarray:
+    """First-order geometric (Sampson) distance of each match to ``F``, in pixels."""
+    x0, x1 = _homogeneous(np.asarray(points0, float)), _homogeneous(np.asarray(points1, float))
+    Fx0 = x0 @ F.T
+    Ftx1 = x1 @ F
+    num = np.sum(x1 * Fx0, axis=1) ** 2
+    den = Fx0[:, 0] ** 2 + Fx0[:, 1] ** 2 + Ftx1[:, 0] ** 2 + Ftx1[:, 1] ** 2
+    return np.sqrt(num / np.maximum(den, 1e-300))
+
+
+def symmetric_epipolar_distance(F, points0, points1) -> np.ndarray:
+    """Mean of the two point-to-epipolar-line distances (pixels) of each match."""
+    x0, x1 = _homogeneous(np.asarray(points0, float)), _homogeneous(np.asarray(points1, float))
+    Fx0 = x0 @ F.T
+    Ftx1 = x1 @ F
+    r = np.abs(np.sum(x1 * Fx0, axis=1))
+    d1 = r / np.maximum(np.hypot(Fx0[:, 0], Fx0[:, 1]), 1e-300)
+    d0 = r / np.maximum(np.hypot(Ftx1[:, 0], Ftx1[:, 1]), 1e-300)
+    return 0.5 * (d0 + d1)
+
+
+def _skew(v) -> np.ndarray:
+    return np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]], dtype=np.float64)
+
+
+def fundamental_from_pose(R, t, K0, K1) -> np.ndarray:
+    """F with ``x1^T F x0 = 0`` for the pose ``X1 = R X0 + t``."""
+    E = _skew(np.asarray(t, float).ravel()) @ np.asarray(R, float)
+    return np.linalg.inv(K1).T @ E @ np.linalg.inv(K0)
+
+
+def rotation_error_deg(R_est, R_gt) -> float:
+    cos = (np.trace(np.asarray(R_est).T @ np.asarray(R_gt)) - 1.0) / 2.0
+    return float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
+
+
+def translation_error_deg(t_est, t_gt) -> float:
+    """Angle between translation directions, as min(a, 180 - a) (the sign is unobservable)."""
+    a, b = np.asarray(t_est, float).ravel(), np.asarray(t_gt, float).ravel()
+    na, nb = np.linalg.norm(a), np.linalg.norm(b)
+    if na == 0 or nb == 0:
+        return float("inf")
+    ang = float(np.degrees(np.arccos(np.clip(a @ b / (na * nb), -1.0, 1.0))))
+    return min(ang, 180.0 - ang)
+
+
+def pose_error_deg(pose: Pose | None, T_0to1) -> tuple[float, float]:
+    """(rotation error, translation direction error) in degrees; inf for a failed estimate."""
+    if pose is None:
+        return float("inf"), float("inf")
+    T = np.asarray(T_0to1, dtype=np.float64)
+    return rotation_error_deg(pose.R, T[:3, :3]), translation_error_deg(pose.t, T[:3, 3])
+
+
+def pose_auc(errors, thresholds=(5, 10, 20)) -> list[float]:
+    """Area under the cumulative pose-error curve up to each threshold (SuperGlue), in [0, 1]."""
+    errors = np.sort(np.asarray(list(errors), dtype=np.float64))
+    if len(errors) == 0:
+        return [0.0 for _ in thresholds]
+    recall = (np.arange(len(errors)) + 1) / len(errors)
+    errors = np.concatenate([[0.0], errors])
+    recall = np.concatenate([[0.0], recall])
+    aucs = []
+    for t in thresholds:
+        last = np.searchsorted(errors, t)
+        r = np.concatenate([recall[:last], [recall[last - 1]]])
+        e = np.concatenate([errors[:last], [t]])
+        aucs.append(float(np.trapezoid(r, x=e) / t))
+    return aucs

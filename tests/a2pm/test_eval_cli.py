@@ -1,0 +1,156 @@
+"""The ``a2pm eval`` command end to end on small subsets of the real sets."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from a2pm.eval import find_sets, json_safe
+from a2pm.errors import DataError
+
+TOP_KEYS = {"data", "kind", "matcher", "area", "size", "n_pairs", "seconds_per_pair", "summary", "pairs"}
+
+
+def subset(data_dir: Path, name: str, ids: list[str], dest: Path) -> Path:
+    """A set of a few pairs of ``name``: links to the real images, the manifest rewritten."""
+    src = data_dir / name
+    dest.mkdir(parents=True)
+    rows = [json.loads(l) for l in (src / "pairs.jsonl").read_text().splitlines() if l.strip()]
+    rows = [r for r in rows if r["id"] in ids]
+    assert len(rows) == len(ids)
+    for entry in src.iterdir():
+        if entry.name != "pairs.jsonl":
+            (dest / entry.name).symlink_to(entry)
+    (dest / "pairs.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    return dest
+
+
+def run_cli(*args, cwd=None):
+    return subprocess.run([sys.executable, "-m", "a2pm.cli", *args], capture_output=True,
+                          text=True, timeout=900, cwd=cwd)
+
+
+def strict_load(path: Path):
+    def refuse(name):
+        raise ValueError(f"non-strict JSON constant {name}")
+    return json.loads(path.read_text(), parse_constant=refuse)
+
+
+def test_eval_pose_subset_end_to_end(data_dir, tmp_path):
+    s = subset(data_dir, "kitti00", ["kitti00_0_1", "kitti00_2_3"], tmp_path / "k")
+    out = tmp_path / "out.json"
+    r = run_cli("eval", "--data", str(s), "--matcher", "xfeat", "--size", "640", "--json", str(out))
+    assert r.returncode == 0, r.stderr
+    doc = strict_load(out)
+    assert set(doc) == TOP_KEYS
+    assert doc["kind"] == "pose" and doc["matcher"] == "xfeat" and doc["area"] == "none"
+    assert doc["size"] == 640 and doc["n_pairs"] == 2 and doc["seconds_per_pair"] > 0
+    assert {"auc5", "auc10", "auc20", "n_failed"} <= set(doc["summary"])
+    assert 0 <= doc["summary"]["auc5"] <= doc["summary"]["auc10"] <= doc["summary"]["auc20"] <= 100
+    assert doc["summary"]["auc20"] > 50  # XFeat gets these easy KITTI pairs within a few degrees
+    assert [p["id"] for p in doc["pairs"]] == ["kitti00_0_1", "kitti00_2_3"]
+    assert all(p["err_pose"] < 10 for p in doc["pairs"])
+    # the table and the per-pair errors are printed
+    assert "AUC@5" in r.stdout and "kitti00_2_3" in r.stdout
+
+
+def test_eval_markdown_and_every_kind(data_dir, tmp_path):
+    root = tmp_path / "sets"
+    subset(data_dir, "rgbd", ["rgbd_1_2"], root / "rgbd")
+    subset(data_dir, "homography", ["lebeda_BostonLib", "graffiti_1_2"], root / "homography")
+    subset(data_dir, "fundamental", ["fund_Brussels"], root / "fundamental")
+    subset(data_dir, "stereo_rectified", ["middlebury_Adirondack"], root / "stereo_rectified")
+    out = tmp_path / "all.json"
+    r = run_cli("eval", "--data", str(root), "--matcher", "sift", "--json", str(out), "--markdown")
+    assert r.returncode == 0, r.stderr
+    assert "| matcher |" in r.stdout
+    docs = {Path(d["data"]).name: d for d in strict_load(out)}
+    assert set(docs) == {"rgbd", "homography", "fundamental", "stereo_rectified"}
+    assert all(set(d) == TOP_KEYS for d in docs.values())
+    assert {"auc5", "mma3", "mma5", "mma7"} <= set(docs["rgbd"]["summary"])
+    rgbd = docs["rgbd"]["summary"]
+    assert 0 <= rgbd["mma3"] <= rgbd["mma5"] <= rgbd["mma7"] <= 100
+    h = docs["homography"]["summary"]
+    assert {"median_transfer_px", "median_corner_px"} <= set(h)
+    assert h["median_transfer_px"] < 5 and h["median_corner_px"] < 10
+    f = docs["fundamental"]["summary"]
+    assert {"median_epi_px", "share_lt1", "share_lt2"} <= set(f) and f["median_epi_px"] < 3
+    rect = docs["stereo_rectified"]
+    assert rect["kind"] == "rectified"
+    assert {"auc5", "auc10", "auc20", "n_failed", "share_dy_lt1"} <= set(rect["summary"])
+    assert rect["summary"]["share_dy_lt1"] > 80
+
+
+def test_infinite_errors_are_written_as_null():
+    doc = json_safe({"a": float("inf"), "b": [1.0, float("nan")], "c": {"d": -float("inf")}})
+    assert doc == {"a": None, "b": [1.0, None], "c": {"d": None}}
+    json.dumps(doc, allow_nan=False)
+
+
+def bad_run(tmp_path, *args):
+    out = tmp_path / "never.json"
+    r = run_cli("eval", *args, "--json", str(out))
+    assert r.returncode == 2, (r.returncode, r.stderr)
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in r.stderr, r.stderr
+    assert not out.exists()
+    return lines[0]
+
+
+def test_bad_input_one_line_exit_2_nothing_written(data_dir, tmp_path):
+    good = subset(data_dir, "kitti00", ["kitti00_0_1"], tmp_path / "good")
+    msg = bad_run(tmp_path, "--data", str(tmp_path / "nowhere"), "--matcher", "sift")
+    assert "no such folder" in msg
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    assert "no pairs.jsonl" in bad_run(tmp_path, "--data", str(empty), "--matcher", "sift")
+    msg = bad_run(tmp_path, "--data", str(good), "--matcher", "superglue")
+    assert "superglue" in msg and "sift" in msg
+    assert "positive" in bad_run(tmp_path, "--data", str(good), "--matcher", "sift", "--size", "0")
+    assert "positive" in bad_run(tmp_path, "--data", str(good), "--matcher", "sift", "--size", "-5")
+    msg = bad_run(tmp_path, "--data", str(good), "--matcher", "sift", "--area", "magic")
+    assert "magic" in msg and "none" in msg
+
+    malformed = subset(data_dir, "kitti00", ["kitti00_0_1"], tmp_path / "malformed")
+    (malformed / "pairs.jsonl").write_text('{"id": "x", "kind": "pose", "image0": \n')
+    assert "line 1" in bad_run(tmp_path, "--data", str(malformed), "--matcher", "sift")
+
+    nokey = subset(data_dir, "kitti00", ["kitti00_0_1"], tmp_path / "nokey")
+    row = json.loads((nokey / "pairs.jsonl").read_text())
+    del row["K1"]
+    (nokey / "pairs.jsonl").write_text(json.dumps(row) + "\n")
+    assert "K1" in bad_run(tmp_path, "--data", str(nokey), "--matcher", "sift")
+
+    unreadable = tmp_path / "unreadable"
+    unreadable.mkdir()
+    (unreadable / "a.png").write_bytes(b"this is not an image")
+    row["K1"] = row["K0"]
+    row["image0"] = row["image1"] = "a.png"
+    (unreadable / "pairs.jsonl").write_text(json.dumps(row) + "\n")
+    msg = bad_run(tmp_path, "--data", str(unreadable), "--matcher", "sift")
+    assert "a.png" in msg and "decode" in msg
+    # a file with an image signature but truncated data fails during the run, still in one line
+    png = (data_dir / "kitti00" / "image_0" / "000000.png").read_bytes()
+    (unreadable / "a.png").write_bytes(png[:200])
+    msg = bad_run(tmp_path, "--data", str(unreadable), "--matcher", "sift")
+    assert "a.png" in msg and "decode" in msg
+
+
+def test_find_sets_names_the_missing_image(data_dir, tmp_path):
+    s = subset(data_dir, "kitti00", ["kitti00_0_1"], tmp_path / "s")
+    row = json.loads((s / "pairs.jsonl").read_text())
+    row["image1"] = "image_0/999999.png"
+    (s / "pairs.jsonl").write_text(json.dumps(row) + "\n")
+    with pytest.raises(DataError, match="999999.png") as exc:
+        find_sets(s)
+    assert exc.value.field == "image1"
+
+
+def test_every_shared_set_loads(data_dir):
+    sets = {s.name: s for s in find_sets(data_dir)}
+    assert {"kitti00", "rgbd", "stereo_rectified", "homography", "fundamental"} <= set(sets)
+    assert sets["rgbd"].has_depth and not sets["kitti00"].has_depth
+    assert len(sets["stereo_rectified"].pairs) == 42
