@@ -1,0 +1,227 @@
+"""DMESA: dense area matching from patch matches (SPEC section 5).
+
+For each source area (the nodes of image 0's graph at the point-matching level
+l* = 1; then image 1's nodes at l* with IoU < 0.8 to every target area already
+found):
+
+1. Patch matches, area -> image: the area's square crop against the whole target
+   image (:class:`~a2pm.area_matchers.coarse.CoarseMatcher`), all areas of an
+   image in one network batch, the target's descriptor map computed once.
+2. Matching distribution in the target: mu_k = patch centre,
+   Sigma_k = diag(w_p / c_k, h_p / c_k), w_p = h_p = 8, pi_k = 1/K.
+3. Cycle consistency, image -> area: the target image's patches matched against
+   the whole source image (once per pair; the same dual-softmax MNN relation
+   serves both directions); the reverse matches landing inside the source area
+   are the observations: ``samples_per_match`` draws from N(point, Sigma) around
+   each of their target-side points (seeded RNG).  S_EM EM steps starting from
+   the forward GMM.  The same on the source side (initial GMM on the forward
+   matches' source points, observations around the reverse matches' source
+   points) refines the source area.  Without reverse matches the forward GMM
+   is used unrefined.  Covariances stay diagonal in the M-step and the E-step
+   looks at the ``em_neighbours`` components nearest each reverse match
+   (**choice**, see :mod:`a2pm.area_matchers.gmm`): cost O(samples x 16), not
+   O(samples x K).
+4. p(x) on a grid (``grid_stride`` px in the working frame), normalised to a
+   maximum of 1, thresholded at T_c = e^-1 / (2 pi); the box of the largest
+   8-connected component, mapped back to original pixels.
+
+Frames **(choice)**: every GMM lives in the working frame of its image (longer
+side ``image_size``, 640 by default: the frame of the paper's 8 px patches),
+on both sides.  Boxes go back to the original image with the per-axis scale;
+in original pixels this is Sigma_orig = S Sigma S with S = diag(W/W', H/H'),
+i.e. the patch size, not the variance, scales with the image.
+
+``score`` of an :class:`AreaMatch` **(choice)**: the geometric mean of the share
+of the refined distribution's mass (on the grid) inside the selected component,
+target side and source side: 1 when all the matching evidence agrees on one
+region in both images.
+
+Timings (``match_areas(..., timings=d)``): ``features`` (both dense maps),
+``image_matching`` (the image <-> image matches), ``crops`` (crop descriptors),
+``patch_matching`` (area -> image), ``em``, ``areas`` (grid, threshold,
+components), ``total``.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from types import MappingProxyType
+from typing import Any, Mapping
+
+import numpy as np
+import torch
+
+from ..area_graph import AreaGraph
+from ..errors import ConfigError
+from ..point_matchers.base import Matches
+from .base import AreaMatch, AreaMatcher
+from .coarse import CoarseMatcher, DenseFeatures, gray_float, points_in_box
+from .gmm import Mixtures, density_grid, em_diagonal, largest_component_box, pack, \
+    sample_observations
+
+__all__ = ["DMESA", "box_iou"]
+
+logger = logging.getLogger(__name__)
+
+_COARSE_KEYS = tuple(CoarseMatcher.default_conf)
+PATCH_MULTIPLE = 32  # working sizes are multiples of 32, so the grid stride must divide 32
+
+
+def box_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """IoU of every box of ``a`` (N x 4) with every box of ``b`` (M x 4): N x M."""
+    a = np.asarray(a, dtype=np.float64).reshape(-1, 4)
+    b = np.asarray(b, dtype=np.float64).reshape(-1, 4)
+    iw = np.clip(np.minimum(a[:, None, 2], b[None, :, 2])
+                 - np.maximum(a[:, None, 0], b[None, :, 0]), 0, None)
+    ih = np.clip(np.minimum(a[:, None, 3], b[None, :, 3])
+                 - np.maximum(a[:, None, 1], b[None, :, 1]), 0, None)
+    inter = iw * ih
+    area_a = (a[:, 2] - a[:, 0]) * (a[:, 3] - a[:, 1])
+    area_b = (b[:, 2] - b[:, 0]) * (b[:, 3] - b[:, 1])
+    union = area_a[:, None] + area_b[None, :] - inter
+    return np.where(union > 0, inter / np.where(union > 0, union, 1), 0.0)
+
+
+class DMESA(AreaMatcher):
+    """Dense area matching: patch matches -> GMM -> cycle-consistent EM -> areas."""
+
+    name = "dmesa"
+    default_conf = MappingProxyType({
+        "source_level": 1,  # l*, SPEC 4 / 5: areas of 130^2..256^2 px at 640x480
+        "both_directions": True,  # SPEC 5: then image 1's areas not yet covered
+        "iou_skip": 0.8,  # SPEC 5: skip a source area with IoU >= 0.8 to a matched one
+        # coarse patch matching (SPEC 5.1; see coarse.CoarseMatcher for the reasons)
+        **CoarseMatcher.default_conf,
+        "patch_size": 8.0,  # w_p = h_p, paper section "Matching distribution generation"
+        "min_matches": 10,  # reference code: an area needs more than 10 patch matches
+        "em_steps": 3,  # S_EM: 3 best in the paper's ablation (1 in its implementation details)
+        "samples_per_match": 32,  # reference code: 32 draws around each reverse match
+        "em_neighbours": 16,  # choice: E-step over the 16 components nearest each reverse
+                              # match (two rings of 8 px patches); see gmm.em_diagonal
+        "min_variance": 1.0,  # choice: floor on EM variances (px^2, working frame) against collapse
+        "threshold": math.exp(-1) / (2 * math.pi),  # T_c, paper implementation details
+        "grid_stride": 4,  # choice: p(x) on a 4 px grid of the working frame (160x120 at 640x480)
+        "seed": 0,  # choice: the EM's observations are seeded, results are deterministic
+    })
+
+    def __init__(self, conf: Mapping[str, Any] | None = None, device="auto", cache=None):
+        super().__init__(conf, device, cache)
+        c = self.conf
+        if c["source_level"] < 0:
+            raise ConfigError("source_level must be >= 0", field="source_level")
+        if not 0 < c["iou_skip"] <= 1:
+            raise ConfigError("iou_skip must be in (0, 1]", field="iou_skip")
+        if c["patch_size"] <= 0 or c["min_variance"] <= 0:
+            raise ConfigError("patch_size and min_variance must be positive", field="patch_size")
+        for key, low in (("em_steps", 0), ("samples_per_match", 1), ("min_matches", 1),
+                         ("em_neighbours", 1)):
+            if c[key] < low:
+                raise ConfigError(f"{key} must be >= {low}", field=key)
+        if not 0 < c["threshold"] < 1:
+            raise ConfigError("threshold must be in (0, 1)", field="threshold")
+        if c["grid_stride"] < 1 or PATCH_MULTIPLE % c["grid_stride"]:
+            raise ConfigError(f"grid_stride must divide {PATCH_MULTIPLE}", field="grid_stride")
+        self.coarse = CoarseMatcher({k: c[k] for k in _COARSE_KEYS}, self.device, self.cache)
+
+    # ------------------------------------------------------------------ flow
+    def _match(self, image0: np.ndarray, image1: np.ndarray, graph0: AreaGraph,
+               graph1: AreaGraph, timings: dict[str, float]) -> list[AreaMatch]:
+        for key in ("features", "image_matching", "crops", "patch_matching", "em", "areas"):
+            timings[key] = 0.0
+        level = self.conf["source_level"]
+        sources0 = np.array([n.box for n in graph0.nodes_at_level(level)]).reshape(-1, 4)
+        sources1 = np.array([n.box for n in graph1.nodes_at_level(level)]).reshape(-1, 4)
+        if len(sources0) == 0 and (len(sources1) == 0 or not self.conf["both_directions"]):
+            return []
+        t = time.perf_counter()
+        gray0, gray1 = gray_float(image0), gray_float(image1)
+        feats0 = self.coarse.image_features(image0, gray0)
+        feats1 = self.coarse.image_features(image1, gray1)
+        timings["features"] = time.perf_counter() - t
+        t = time.perf_counter()
+        matches = self.coarse.match_images(feats0, feats1)
+        timings["image_matching"] = time.perf_counter() - t
+
+        out = [AreaMatch(bs, bt, score, "0to1") for bs, bt, score in
+               self._direction(image0, gray0, feats0, feats1, sources0, matches, 0, timings)]
+        if self.conf["both_directions"] and len(sources1):
+            if out:
+                iou = box_iou(sources1, np.array([m.box1 for m in out]))
+                sources1 = sources1[iou.max(axis=1) < self.conf["iou_skip"]]
+            reverse = Matches(matches.points1, matches.points0, matches.confidence)
+            out += [AreaMatch(bt, bs, score, "1to0") for bs, bt, score in
+                    self._direction(image1, gray1, feats1, feats0, sources1, reverse, 1, timings)]
+        return out
+
+    def _direction(self, image: np.ndarray, gray: np.ndarray, fs: DenseFeatures,
+                   ft: DenseFeatures, boxes: np.ndarray, matches: Matches, direction: int,
+                   timings: dict[str, float]) -> list[tuple[tuple, tuple, float]]:
+        """Match each source box of ``image`` into the target; ``matches``: image-level
+        patch matches, ``points0`` in the source image, ``points1`` in the target."""
+        if len(boxes) == 0:
+            return []
+        c = self.conf
+        t = time.perf_counter()
+        crops = self.coarse.crop_features(image, boxes, gray)
+        timings["crops"] += time.perf_counter() - t
+        t = time.perf_counter()
+        forward = self.coarse.match_areas_to_image(image, boxes, ft, crops)
+        timings["patch_matching"] += time.perf_counter() - t
+        valid = [i for i, f in enumerate(forward) if len(f) >= c["min_matches"]]
+        logger.debug("direction %d: %d source areas, %d with >= %d patch matches", direction,
+                     len(boxes), len(valid), c["min_matches"])
+        if not valid:
+            return []
+
+        t = time.perf_counter()
+        reverse = [matches.select(points_in_box(matches.points0, boxes[i])) for i in valid]
+        fwd = [forward[i] for i in valid]
+        sides = []
+        for side, feats, pick in ((0, ft, lambda m: m.points1), (1, fs, lambda m: m.points0)):
+            work = lambda p: (p + 0.5) * feats.scale  # noqa: E731  original -> working edges
+            init = Mixtures.from_points([work(pick(m)) for m in fwd],
+                                        [c["patch_size"] / m.confidence for m in fwd],
+                                        self.device)
+            obs = [sample_observations(work(pick(m)), c["patch_size"] / m.confidence,
+                                       c["samples_per_match"],
+                                       np.random.default_rng([c["seed"], direction, i, side]))
+                   for i, m in zip(valid, reverse)]
+            samples, mask = pack(obs, (c["samples_per_match"], 2))
+            mix = em_diagonal(init, torch.from_numpy(samples).to(self.device),
+                              torch.from_numpy(mask).to(self.device), c["em_steps"],
+                              c["min_variance"], c["em_neighbours"], c["max_elements"])
+            sides.append((feats, mix))
+        timings["em"] += time.perf_counter() - t
+
+        t = time.perf_counter()
+        found: list[list] = [[] for _ in valid]
+        for feats, mix in sides:
+            dens = density_grid(mix, feats.working_size, c["grid_stride"],
+                                c["max_elements"]).cpu().numpy()
+            for j in range(len(valid)):
+                found[j].append(self._area(dens[j], feats))
+        timings["areas"] += time.perf_counter() - t
+
+        out = []
+        for (target, source) in found:
+            if target is None or source is None:
+                continue
+            out.append((source[0], target[0], math.sqrt(target[1] * source[1])))
+        return out
+
+    def _area(self, density: np.ndarray, feats: DenseFeatures):
+        """(box in original pixels, mass share) of the density's largest component, or None."""
+        got = largest_component_box(density, self.conf["threshold"], self.conf["grid_stride"])
+        if got is None:
+            return None
+        box, mass = got
+        w, h = feats.image_size
+        sx, sy = feats.scale
+        box = (min(max(box[0] / sx, 0.0), w), min(max(box[1] / sy, 0.0), h),
+               min(max(box[2] / sx, 0.0), w), min(max(box[3] / sy, 0.0), h))
+        if box[2] <= box[0] or box[3] <= box[1]:
+            return None
+        return box, min(max(mass, 0.0), 1.0)
+
