@@ -1,0 +1,63 @@
+"""The settings of cropping and fusion, each default with its source."""
+
+from __future__ import annotations
+
+from typing import Any, Mapping
+
+from ..config import merge_conf
+from ..errors import ConfigError
+
+__all__ = ["default_conf", "make_conf"]
+
+default_conf: Mapping[str, Any] = {
+    # --- crop E -> C (SPEC 6) ---
+    "size": 480,            # paper: PM input 480x480 ("small"); 640 is its "large" setting
+    "aspect_ratio": 1.0,    # paper appendix "Area image cropping": r_a = W/H, usually 1 (square)
+    "crop_scale": 1.2,      # reference code: an area is scaled by 1.2 before the aspect expansion
+    "fit": "stretch",       # choice: a window clipped by the image border is resized to the PM size
+                            # ("stretch", SPEC 6 literally) or resized keeping its aspect and
+                            # zero-padded bottom/right ("pad", the reference code's padding modes)
+    "inside": "area",       # choice: keep matches inside the ORIGINAL area boxes ("area"; the
+                            # reference code's reject_out_area_flag) or inside the crop windows ("crop")
+    "batch_size": 8,        # choice: crops per matcher.match_batch call (memory bound, not a result)
+    # --- GAM (SPEC 6, from SGAM) ---
+    "min_matches": 100,     # SPEC 6: an area pair needs more than 100 matches to fit F
+    "min_inliers": 100,     # reference code: ... and more than 100 F inliers (random matches fail)
+    "f_threshold_px": 1.0,  # SPEC 6: MAGSAC++ with 1 px, in full-image pixels
+    "phi": 3.5,             # paper Table "Area matching": phi = 3.5 best; tau = phi * mean_i d_i
+    "consistency": "median",  # choice: consistency of area i = median over the areas j of the mean
+                            # Sampson distance of j's inliers under F_i ("median"), robust to one wrong
+                            # area; "mean" pools all areas' inliers (SPEC 6 step 3 / reference code
+                            # literally), where one wrong area with many inliers sinks every area
+    # --- global match collection (SPEC 6 step 4) ---
+    "occupancy": 0.6,       # paper "Match fusion": occupancy ratio 0.6
+    "global_factor": 2.0,   # SPEC 6 / reference code: global matches within 2x the mean Sampson distance
+    "global_size": 640,     # choice: whole-image PM input, longer side (SPEC 9: KITTI at 640)
+    # --- output ---
+    "dedup_px": 1.0,        # choice: matches whose points round to the same 1 px grid cell in both
+                            # images are one match (overlapping areas); the most confident stays; 0 = off
+}
+
+_CHOICES = {"fit": ("stretch", "pad"), "inside": ("area", "crop"),
+            "consistency": ("median", "mean")}
+_POSITIVE = ("size", "aspect_ratio", "crop_scale", "batch_size", "f_threshold_px", "phi",
+             "global_factor", "global_size")
+
+
+def make_conf(overrides: Mapping[str, Any] | None = None) -> Mapping[str, Any]:
+    """Merge ``overrides`` into :data:`default_conf` and validate the values."""
+    conf = merge_conf(default_conf, overrides, owner="fusion")
+    for key, allowed in _CHOICES.items():
+        if conf[key] not in allowed:
+            raise ConfigError(f"'{key}' must be one of {', '.join(allowed)}, got {conf[key]!r}",
+                              field=key)
+    for key in _POSITIVE:
+        if not conf[key] > 0:
+            raise ConfigError(f"'{key}' must be positive, got {conf[key]!r}", field=key)
+    for key in ("min_matches", "min_inliers", "dedup_px"):
+        if conf[key] < 0:
+            raise ConfigError(f"'{key}' must not be negative, got {conf[key]!r}", field=key)
+    if not 0.0 <= conf["occupancy"] <= 1.0:
+        raise ConfigError(f"'occupancy' must lie in [0, 1], got {conf['occupancy']!r}",
+                          field="occupancy")
+    return conf

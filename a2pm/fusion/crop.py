@@ -1,0 +1,131 @@
+"""Crop E -> C (SPEC 6): an area expanded to the PM's aspect, cut from the original, resized.
+
+The map back is exact under the pixel-centre convention of ``cv2.resize``: a pixel
+``u'`` of the resized crop samples the window at ``(u' + 0.5) / s - 0.5``, so a point
+``p'`` of the crop is the full-image point ``p' * scale + offset`` with
+``scale = 1 / s`` and ``offset = 0.5 * scale - 0.5 + window origin`` (per axis).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from ..errors import InputError
+
+__all__ = ["Crop", "expand_box_to_aspect", "crop_window", "crop_area", "pm_input_size"]
+
+
+@dataclass(frozen=True)
+class Crop:
+    """One area crop handed to the point matcher.
+
+    ``image``: the PM input, ``out_h x out_w`` (x3 for RGB); ``box``: the area box it was
+    made for; ``expanded``: the box after the 1.2x scaling, the aspect expansion and the
+    move into the image (float); ``window``: the integer pixels cut from the original,
+    ``(x0, y0, x1, y1)`` exclusive; ``scale``, ``offset``: ``(sx, sy)``, ``(ox, oy)`` with
+    ``full = crop * scale + offset``; ``content``: ``(w, h)`` of the resized window inside
+    ``image`` (smaller than the image only when ``fit="pad"``).
+    """
+
+    image: np.ndarray
+    box: tuple[float, float, float, float]
+    expanded: tuple[float, float, float, float]
+    window: tuple[int, int, int, int]
+    scale: tuple[float, float]
+    offset: tuple[float, float]
+    content: tuple[int, int]
+
+    def to_full(self, points: np.ndarray) -> np.ndarray:
+        """Crop pixel coordinates (N x 2) -> full-image pixel coordinates."""
+        return np.asarray(points, dtype=np.float64) * np.asarray(self.scale) + np.asarray(self.offset)
+
+    def to_crop(self, points: np.ndarray) -> np.ndarray:
+        """Full-image pixel coordinates (N x 2) -> crop pixel coordinates."""
+        return (np.asarray(points, dtype=np.float64) - np.asarray(self.offset)) / np.asarray(self.scale)
+
+
+def pm_input_size(size: int, aspect_ratio: float = 1.0) -> tuple[int, int]:
+    """``(width, height)`` of the PM input: ``size`` wide, ``size / aspect_ratio`` high."""
+    if size < 1 or aspect_ratio <= 0:
+        raise InputError(f"size must be >= 1 and aspect_ratio > 0, got {size}, {aspect_ratio}",
+                         field="size")
+    return int(size), max(1, int(round(size / aspect_ratio)))
+
+
+def _fit(lo: float, length: float, limit: float) -> tuple[float, float]:
+    """Move the interval ``[lo, lo + length]`` into ``[0, limit]``; clip it only if longer."""
+    if length >= limit:
+        return 0.0, float(limit)
+    start = min(max(lo, 0.0), limit - length)
+    return start, start + length
+
+
+def expand_box_to_aspect(box, width: int, height: int, aspect_ratio: float = 1.0,
+                         scale: float = 1.2) -> np.ndarray:
+    """The crop box of an area: scaled by ``scale`` about its centre, the short side expanded
+    to ``aspect_ratio = W/H`` (if W/H > r: H = W / r, else W = H * r), then moved so it lies in
+    the ``width x height`` image, clipped only along a side longer than the image."""
+    x0, y0, x1, y1 = (float(v) for v in box)
+    w, h = (x1 - x0) * scale, (y1 - y0) * scale
+    if not (w > 0 and h > 0 and np.isfinite([w, h]).all()):
+        raise InputError(f"cannot crop the degenerate box {tuple(box)}", field="box")
+    if w / h > aspect_ratio:
+        h = w / aspect_ratio
+    else:
+        w = h * aspect_ratio
+    cx, cy = (x0 + x1) / 2.0, (y0 + y1) / 2.0
+    ax0, ax1 = _fit(cx - w / 2.0, w, width)
+    ay0, ay1 = _fit(cy - h / 2.0, h, height)
+    return np.array([ax0, ay0, ax1, ay1])
+
+
+def crop_window(expanded, width: int, height: int) -> tuple[int, int, int, int]:
+    """Integer pixel window of a (float) expanded box: sides rounded, then kept in the image."""
+    x0, y0, x1, y1 = (float(v) for v in expanded)
+    out = []
+    for lo, hi, limit in ((x0, x1, width), (y0, y1, height)):
+        length = int(min(limit, max(1, round(hi - lo))))
+        start = int(min(max(round(lo), 0), limit - length))
+        out.append((start, start + length))
+    (wx0, wx1), (wy0, wy1) = out
+    return wx0, wy0, wx1, wy1
+
+
+def crop_area(image: np.ndarray, box, size: int = 480, aspect_ratio: float = 1.0,
+              scale: float = 1.2, fit: str = "stretch") -> Crop:
+    """Crop the area ``box`` from the full-resolution ``image`` and resize it to the PM input.
+
+    ``fit="stretch"`` resizes the window to exactly ``pm_input_size(size, aspect_ratio)``
+    (per-axis scales differ only where the image border clipped the window);
+    ``fit="pad"`` keeps the window's aspect and zero-pads bottom and right.
+    """
+    if fit not in ("stretch", "pad"):
+        raise InputError(f"fit must be 'stretch' or 'pad', got {fit!r}", field="fit")
+    height, width = image.shape[:2]
+    out_w, out_h = pm_input_size(size, aspect_ratio)
+    expanded = expand_box_to_aspect(box, width, height, aspect_ratio, scale)
+    wx0, wy0, wx1, wy1 = crop_window(expanded, width, height)
+    patch = image[wy0:wy1, wx0:wx1]
+    ww, wh = wx1 - wx0, wy1 - wy0
+    if fit == "stretch":
+        rw, rh = out_w, out_h
+    else:
+        s = min(out_w / ww, out_h / wh)
+        rw, rh = min(out_w, max(1, int(round(ww * s)))), min(out_h, max(1, int(round(wh * s))))
+    interp = cv2.INTER_AREA if (rw < ww and rh < wh) else cv2.INTER_LINEAR
+    resized = patch if (rw, rh) == (ww, wh) else cv2.resize(patch, (rw, rh), interpolation=interp)
+    if (rw, rh) != (out_w, out_h):
+        canvas = np.zeros((out_h, out_w) + image.shape[2:], dtype=image.dtype)
+        canvas[:rh, :rw] = resized
+        resized = canvas
+    sx, sy = ww / rw, wh / rh
+    return Crop(image=np.ascontiguousarray(resized),
+                box=tuple(float(v) for v in box),
+                expanded=tuple(float(v) for v in expanded),
+                window=(wx0, wy0, wx1, wy1),
+                scale=(sx, sy),
+                offset=(0.5 * sx - 0.5 + wx0, 0.5 * sy - 0.5 + wy0),
+                content=(rw, rh))
