@@ -18,6 +18,8 @@ __all__ = ["main", "build_parser"]
 
 COMMAND_MODULES = (
     "a2pm.eval.cli",
+    "a2pm.eval.bench_match",
+    "a2pm.segmentation.cli",
 )
 
 

@@ -13,7 +13,7 @@ import numpy as np
 
 from .errors import InputError
 
-__all__ = ["read_image", "decode_image", "to_gray", "to_rgb", "resize_longer", "check_image"]
+__all__ = ["read_image", "decode_image", "longer_side_scale", "to_gray", "to_rgb", "resize_longer", "check_image"]
 
 
 def check_image(image: np.ndarray, field: str = "image") -> np.ndarray:
@@ -87,10 +87,16 @@ def resize_longer(image: np.ndarray, size: int | None) -> tuple[np.ndarray, np.n
     h, w = image.shape[:2]
     if size is None or size == max(h, w):
         return image, np.array([1.0, 1.0])
+    scale = longer_side_scale(image.shape, size)
+    nw, nh = int(round(w * scale[0])), int(round(h * scale[1]))
+    interp = cv2.INTER_AREA if size < max(h, w) else cv2.INTER_LINEAR
+    return cv2.resize(image, (nw, nh), interpolation=interp), scale
+
+
+def longer_side_scale(shape, size: int) -> np.ndarray:
+    """The per-axis scale ``(sx, sy)`` that brings an image of ``shape`` to longer side ``size``."""
     if size <= 0:
         raise InputError(f"size must be positive, got {size}", field="size")
+    h, w = shape[:2]
     s = size / max(h, w)
-    nw, nh = max(1, int(round(w * s))), max(1, int(round(h * s)))
-    interp = cv2.INTER_AREA if s < 1 else cv2.INTER_LINEAR
-    out = cv2.resize(image, (nw, nh), interpolation=interp)
-    return out, np.array([nw / w, nh / h])
+    return np.array([max(1, int(round(w * s))) / w, max(1, int(round(h * s))) / h])

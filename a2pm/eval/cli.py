@@ -56,8 +56,9 @@ def cmd_eval(args) -> int:
         if out.is_dir():
             raise ConfigError(f"--json {out} is a folder; give a file path", field="json")
     matcher = get_matcher(args.matcher, _matcher_conf(args), device=args.device)
+    pipeline = _pipeline(args) if args.area != "none" else None
     results = [evaluate_set(s, matcher, size=args.size, area=args.area,
-                            progress=not args.no_progress) for s in sets]
+                            progress=not args.no_progress, pipeline=pipeline) for s in sets]
     md = args.markdown
     for r in results:
         print(f"\n{'## ' if md else ''}{Path(r['data']).name} ({r['kind']}, {r['n_pairs']} pairs)\n")
@@ -69,17 +70,28 @@ def cmd_eval(args) -> int:
     return 0
 
 
+def _pipeline(args):
+    """One pipeline (and one cache: segmentations survive between runs) for all area runs."""
+    from ..cache import Cache
+    from ..pipeline import Pipeline
+    cache = Cache.disabled() if args.no_cache else Cache(args.cache_dir)
+    return Pipeline(device=args.device, cache=cache)
+
+
 def cmd_results(args) -> int:
     sizes = args.size or [640]
-    for s in sizes:
-        check_eval_args("none", s)
+    areas = args.area or ["none"]
+    for size in sizes:
+        for area in areas:
+            check_eval_args(area, size)
     matchers = args.matchers or available_matchers()
     sets = find_sets(args.data)
     built = [get_matcher(m, device=args.device) for m in matchers]
-    results = [evaluate_set(s, m, size=size, progress=not args.no_progress)
-               for s in sets for size in sizes for m in built]
-    write_results_page(args.out, results, command=" ".join(["a2pm", *sys.argv[2:]])
-                       if args.command_line is None else args.command_line)
+    pipeline = _pipeline(args) if areas != ["none"] else None
+    results = [evaluate_set(s, m, size=size, area=area, progress=not args.no_progress,
+                            pipeline=pipeline)
+               for s in sets for m in built for size in sizes for area in areas]
+    write_results_page(args.out, results, command=" ".join(["a2pm", *sys.argv[1:]]))
     print(f"wrote {args.out} ({len(results)} runs)")
     return 0
 
@@ -97,6 +109,7 @@ def register(commands, bench) -> None:
     p.add_argument("--json", metavar="OUT", help="write the result document here (strict JSON)")
     p.add_argument("--markdown", action="store_true", help="print Markdown tables")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    _cache_args(p)
     p.set_defaults(func=cmd_eval)
 
     r = commands.add_parser("results", help="regenerate the results page (every matcher, every set)")
@@ -104,7 +117,14 @@ def register(commands, bench) -> None:
     r.add_argument("--out", default="docs/results.md")
     r.add_argument("--matchers", nargs="+", choices=available_matchers())
     r.add_argument("--size", type=positive_int, nargs="+", help="sizes (default 640)")
+    r.add_argument("--area", nargs="+", choices=AREA_METHODS, help="area methods (default none)")
     r.add_argument("--device", default="auto")
     r.add_argument("--no-progress", action="store_true")
-    r.add_argument("--command-line", default=None, help=argparse.SUPPRESS)
+    _cache_args(r)
     r.set_defaults(func=cmd_results)
+
+
+def _cache_args(p) -> None:
+    p.add_argument("--cache-dir", default=None,
+                   help="segmentation / feature cache (default: $A2PM_CACHE_DIR or ~/.cache/a2pm)")
+    p.add_argument("--no-cache", action="store_true", help="keep nothing between runs")

@@ -19,7 +19,7 @@ from ..geometry import (estimate_fundamental, estimate_homography, estimate_pose
 from ..point_matchers import Matches
 from .datasets import Pair
 
-__all__ = ["pair_metrics", "summarize", "MMA_THRESHOLDS", "AUC_THRESHOLDS"]
+__all__ = ["pair_metrics", "summarize", "area_metrics", "area_summary", "MMA_THRESHOLDS", "AUC_THRESHOLDS"]
 
 AUC_THRESHOLDS = (5, 10, 20)   # SPEC.md section 9
 MMA_THRESHOLDS = (3, 5, 7)     # SPEC.md section 9
@@ -86,21 +86,25 @@ def _fundamental(pair: Pair, matches: Matches, s0, s1) -> dict:
     return {"epi_px": float(np.median(d)), "failed": False}
 
 
-def depth_reprojection_error(pair: Pair, matches: Matches, depth0: np.ndarray) -> np.ndarray:
-    """Pixel error of each match under depth0 and the true pose; NaN where depth is missing."""
-    p0 = matches.points0
+def project_with_depth(pair: Pair, points0: np.ndarray, depth0: np.ndarray) -> np.ndarray:
+    """Where image-0 pixels land in image 1 under depth0 and the true pose; NaN without depth."""
     h, w = depth0.shape
-    u = np.clip(np.round(p0[:, 0]).astype(int), 0, w - 1)
-    v = np.clip(np.round(p0[:, 1]).astype(int), 0, h - 1)
+    u = np.clip(np.round(points0[:, 0]).astype(int), 0, w - 1)
+    v = np.clip(np.round(points0[:, 1]).astype(int), 0, h - 1)
     z = depth0[v, u].astype(np.float64) / pair.depth_scale
-    X0 = np.linalg.inv(pair.K0) @ np.vstack([p0[:, 0] * z, p0[:, 1] * z, z])
+    X0 = np.linalg.inv(pair.K0) @ np.vstack([points0[:, 0] * z, points0[:, 1] * z, z])
     X1 = pair.T_0to1[:3, :3] @ X0 + pair.T_0to1[:3, 3:4]
     x1 = pair.K1 @ X1
     with np.errstate(divide="ignore", invalid="ignore"):
         proj = (x1[:2] / x1[2]).T
-        err = np.linalg.norm(proj - matches.points1, axis=1)
-    err[(z <= 0) | (X1[2] <= 0)] = np.nan
-    return err
+    proj[(z <= 0) | (X1[2] <= 0)] = np.nan
+    return proj
+
+
+def depth_reprojection_error(pair: Pair, matches: Matches, depth0: np.ndarray) -> np.ndarray:
+    """Pixel error of each match under depth0 and the true pose; NaN where depth is missing."""
+    proj = project_with_depth(pair, matches.points0, depth0)
+    return np.linalg.norm(proj - matches.points1, axis=1)
 
 
 def _mma(pair: Pair, matches: Matches, depth0: np.ndarray) -> dict:
@@ -138,7 +142,15 @@ def _pose_summary(rows: list[dict]) -> dict:
 
 
 def summarize(kind: str, rows: list[dict], has_depth: bool = False) -> dict:
-    """Aggregate per-pair rows (each with a ``source``) into the summary of a set."""
+    """Aggregate per-pair rows (each with a ``source``) into the summary of a set;
+    area methods' rows (with ``n_areas``) add AOR / AMP@0.6 / ACR."""
+    out = _kind_summary(kind, rows, has_depth)
+    if rows and "n_areas" in rows[0]:
+        out.update(area_summary(rows))
+    return out
+
+
+def _kind_summary(kind: str, rows: list[dict], has_depth: bool) -> dict:
     if kind in ("pose", "rectified"):
         out = _pose_summary(rows)
         if kind == "rectified":
@@ -167,3 +179,80 @@ def summarize(kind: str, rows: list[dict], has_depth: bool = False) -> dict:
             "share_lt1": 100.0 * float(np.mean([e < 1.0 for e in epi])),
             "share_lt2": 100.0 * float(np.mean([e < 2.0 for e in epi])),
             "n_failed": sum(bool(r["failed"]) for r in rows)}
+
+
+# --- area metrics (SPEC 9): AOR, AMP@0.6, ACR ------------------------------------------------
+
+AMP_THRESHOLD = 0.6   # SPEC 9: AMP@0.6
+
+
+def box_iou(a, b) -> float:
+    ix = max(0.0, min(a[2], b[2]) - max(a[0], b[0]))
+    iy = max(0.0, min(a[3], b[3]) - max(a[1], b[1]))
+    inter = ix * iy
+    union = (a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter
+    return inter / union if union > 0 else 0.0
+
+
+def _box_grid(box, step: float = 4.0) -> np.ndarray:
+    xs = np.arange(box[0] + 0.5 * step, box[2], step)
+    ys = np.arange(box[1] + 0.5 * step, box[3], step)
+    return np.stack(np.meshgrid(xs, ys), axis=-1).reshape(-1, 2)
+
+
+def _reprojected_box(pair: Pair, box0, shape1, depth0) -> tuple | None:
+    """box0 carried into image 1 by the ground truth, clipped to image 1; None if unknown."""
+    h1, w1 = shape1[:2]
+    if pair.kind == "homography":
+        pts = cv2.perspectiveTransform(_box_grid(box0, 8.0)[None], pair.H_0to1)[0]
+    elif depth0 is not None:
+        grid = _box_grid(box0)
+        pts = project_with_depth(pair, grid, depth0)
+        if np.isfinite(pts).all(axis=1).sum() < 0.3 * len(grid):
+            return None  # too little depth inside the area to say where it goes
+    else:
+        return None
+    pts = pts[np.isfinite(pts).all(axis=1)]
+    if len(pts) == 0:
+        return None
+    x0, y0 = np.clip(pts.min(axis=0), 0, [w1, h1])
+    x1, y1 = np.clip(pts.max(axis=0), 0, [w1, h1])
+    return (float(x0), float(y0), float(x1), float(y1)) if x1 > x0 and y1 > y0 else None
+
+
+def _coverage(boxes, shape, cells: int = 160) -> float:
+    """Share of the image covered by the union of ``boxes`` (on a coarse raster)."""
+    h, w = shape[:2]
+    mask = np.zeros((cells, cells), bool)
+    for b in boxes:
+        c0 = int(np.floor(b[0] / w * cells)), int(np.floor(b[1] / h * cells))
+        c1 = int(np.ceil(b[2] / w * cells)), int(np.ceil(b[3] / h * cells))
+        mask[max(c0[1], 0):min(c1[1], cells), max(c0[0], 0):min(c1[0], cells)] = True
+    return float(mask.mean())
+
+
+def area_metrics(pair: Pair, areas, shape0, shape1, depth0=None) -> dict:
+    """AOR of each area pair where the ground truth allows, and ACR of the pair (percent)."""
+    boxes0 = [a.box0 for a in areas]
+    boxes1 = [a.box1 for a in areas]
+    out = {"n_areas": len(areas), "n_areas_kept": sum(bool(getattr(a, "kept", True)) for a in areas),
+           "acr": 50.0 * (_coverage(boxes0, shape0) + _coverage(boxes1, shape1)) if areas else 0.0}
+    if pair.kind == "homography" or depth0 is not None:
+        aor = []
+        for b0, b1 in zip(boxes0, boxes1):
+            projected = _reprojected_box(pair, b0, shape1, depth0)
+            if projected is not None:
+                aor.append(box_iou(projected, b1))
+        out["aor"] = aor
+    return out
+
+
+def area_summary(rows: list[dict]) -> dict:
+    """Means over a set: AOR and AMP@0.6 over all judged area pairs, ACR over image pairs."""
+    out = {"acr": float(np.mean([r["acr"] for r in rows])),
+           "areas_per_pair": float(np.mean([r["n_areas"] for r in rows]))}
+    aor = [v for r in rows for v in r.get("aor", [])]
+    if any("aor" in r for r in rows):
+        out["aor"] = 100.0 * float(np.mean(aor)) if aor else 0.0
+        out["amp60"] = 100.0 * float(np.mean([v > AMP_THRESHOLD for v in aor])) if aor else 0.0
+    return out

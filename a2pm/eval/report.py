@@ -16,12 +16,19 @@ def summary_columns(result: dict) -> list[tuple[str, str]]:
             cols.append(("share_dy_lt1", "|dy|<1px %"))
         if "mma3" in s:
             cols += [("mma3", "MMA@3"), ("mma5", "MMA@5"), ("mma7", "MMA@7")]
-        return cols + [("n_failed", "failed")]
-    if kind == "homography":
-        return [("median_transfer_px", "median transfer px"), ("median_corner_px", "corner px (graffiti)"),
+        cols.append(("n_failed", "failed"))
+    elif kind == "homography":
+        cols = [("median_transfer_px", "median transfer px"),
+                ("median_corner_px", "corner px (graffiti)"), ("n_failed", "failed")]
+    else:
+        cols = [("median_epi_px", "median epi px"), ("share_lt1", "<1px %"), ("share_lt2", "<2px %"),
                 ("n_failed", "failed")]
-    return [("median_epi_px", "median epi px"), ("share_lt1", "<1px %"), ("share_lt2", "<2px %"),
-            ("n_failed", "failed")]
+    return cols + AREA_COLUMNS
+
+
+#: area-method figures, shown (as "-" for plain matching) whenever a table mixes both
+AREA_COLUMNS = [("areas_per_pair", "areas/pair"), ("aor", "AOR %"), ("amp60", "AMP@0.6 %"),
+                ("acr", "ACR %")]
 
 
 def pair_columns(kind: str) -> list[tuple[str, str]]:
@@ -65,6 +72,8 @@ def format_table(headers: list[str], rows: list[list], markdown: bool = False) -
 def summary_table(results: list[dict], markdown: bool = False, label: str = "matcher") -> str:
     """One row per result (same set), the kind's summary figures and ms per pair."""
     cols = summary_columns(results[0])
+    if all("areas_per_pair" not in r["summary"] for r in results):
+        cols = [c for c in cols if c not in AREA_COLUMNS]
     headers = [label, "area", "size", *(h for _, h in cols), "ms/pair"]
     rows = [[r["matcher"], r["area"], r["size"], *(r["summary"].get(k) for k, _ in cols),
              1000.0 * r["seconds_per_pair"]] for r in results]

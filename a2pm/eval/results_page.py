@@ -21,7 +21,7 @@ _PAIR_KEY = {"pose": "err_pose", "rectified": "err_pose", "homography": None, "f
 def _per_pair_table(results: list[dict]) -> str:
     kind = results[0]["kind"]
     key = _PAIR_KEY[kind]
-    headers = ["pair"] + [f"{r['matcher']}@{r['size']}" for r in results]
+    headers = ["pair"] + [f"{r['area']}+{r['matcher']}@{r['size']}" for r in results]
     rows = []
     for i, p in enumerate(results[0]["pairs"]):
         k = key or ("transfer_px" if "transfer_px" in p else "corner_px")
@@ -35,8 +35,8 @@ def _by_source_table(results: list[dict]) -> str:
     sources = results[0]["summary"].get("by_source")
     if not sources:
         return ""
-    headers = ["source", "matcher", "pairs", "AUC@5", "AUC@10", "AUC@20", "|dy|<1px %"]
-    rows = [[s, r["matcher"], r["summary"]["by_source"][s]["n_pairs"],
+    headers = ["source", "matcher", "area", "size", "pairs", "AUC@5", "AUC@10", "AUC@20", "|dy|<1px %"]
+    rows = [[s, r["matcher"], r["area"], r["size"], r["summary"]["by_source"][s]["n_pairs"],
              *(r["summary"]["by_source"][s].get(k) for k in ("auc5", "auc10", "auc20", "share_dy_lt1"))]
             for s in sources for r in results]
     return format_table(headers, rows, True)

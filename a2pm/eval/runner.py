@@ -11,22 +11,20 @@ from __future__ import annotations
 
 import math
 import time
-from typing import Callable
-
 import cv2
 import numpy as np
 from tqdm import tqdm
 
 from ..errors import ConfigError, DataError, InputError
-from ..image_io import read_image, resize_longer
-from ..point_matchers import Matches, PointMatcher
+from ..image_io import longer_side_scale, read_image
+from ..point_matchers import PointMatcher
 from .datasets import EvalSet, Pair
-from .metrics import pair_metrics, summarize
+from .metrics import area_metrics, pair_metrics, summarize
 
 __all__ = ["AREA_METHODS", "evaluate_set", "json_safe"]
 
-#: area methods the evaluation accepts; later issues add "dmesa" and "mesa"
-AREA_METHODS = ("none",)
+#: area methods the evaluation accepts ("mesa" comes with its issue)
+AREA_METHODS = ("none", "dmesa")
 
 
 def check_eval_args(area: str, size: int) -> None:
@@ -37,13 +35,11 @@ def check_eval_args(area: str, size: int) -> None:
         raise ConfigError(f"size must be a positive number of pixels, got {size}", field="size")
 
 
-def _load(pair: Pair, key: str, size: int):
+def _load(pair: Pair, key: str) -> np.ndarray:
     try:
-        image = read_image(getattr(pair, key), field=key)
+        return read_image(getattr(pair, key), field=key)
     except InputError as exc:
         raise DataError(f"pair {pair.id}: {exc.message}", field=key) from None
-    resized, scale = resize_longer(image, size)
-    return image, resized, scale
 
 
 def _load_depth(pair: Pair) -> np.ndarray | None:
@@ -69,29 +65,43 @@ def json_safe(value):
 
 
 def evaluate_set(evalset: EvalSet, matcher: PointMatcher, size: int = 640, area: str = "none",
-                 progress: bool = True, match_fn: Callable | None = None) -> dict:
-    """Evaluate ``matcher`` on every pair of ``evalset``; returns the result document."""
+                 progress: bool = True, pipeline=None) -> dict:
+    """Evaluate ``matcher`` (alone, or inside ``area`` pairs) on every pair of ``evalset``.
+
+    ``pipeline``: the :class:`a2pm.pipeline.Pipeline` to run area methods with (its
+    cache is reused across sets); built on demand when ``area`` is not ``"none"``.
+    """
     check_eval_args(area, size)
-    match_fn = match_fn or matcher.match
+    from ..pipeline import Pipeline, match_whole  # the pipeline imports every model
+
+    if area != "none" and pipeline is None:
+        pipeline = Pipeline(device=matcher.device)
+
+    def run(image0, image1):
+        if area == "none":
+            return match_whole(matcher, image0, image1, size), ()
+        result = pipeline.match(image0, image1, area=area, matcher=matcher.name, size=size,
+                                matcher_conf=dict(matcher.conf))
+        return result.matches, result.areas
+
     rows = []
     warmed = False
-    bar = tqdm(evalset.pairs, desc=f"{evalset.name} {matcher.name}", unit="pair",
+    bar = tqdm(evalset.pairs, desc=f"{evalset.name} {area}+{matcher.name}@{size}", unit="pair",
                disable=None if progress else True, leave=False, dynamic_ncols=True)
     for pair in bar:
-        full0, img0, s0 = _load(pair, "image0", size)
-        _, img1, s1 = _load(pair, "image1", size)
-        if not warmed:
-            match_fn(img0, img1)
+        image0, image1 = _load(pair, "image0"), _load(pair, "image1")
+        if not warmed:  # model loading is not part of the method's time
+            run(image0, image1)
             warmed = True
         t0 = time.perf_counter()
-        matches: Matches = match_fn(img0, img1)
+        matches, areas = run(image0, image1)
         seconds = time.perf_counter() - t0
-        # back to pixels of the original images, where the ground truth lives
-        matches = matches.transformed(scale0=1 / s0, offset0=0.5 / s0 - 0.5,
-                                      scale1=1 / s1, offset1=0.5 / s1 - 0.5)
-        h0, w0 = full0.shape[:2]
+        s0, s1 = longer_side_scale(image0.shape, size), longer_side_scale(image1.shape, size)
+        depth0 = _load_depth(pair)
         row = {"id": pair.id, "source": pair.source, "n_matches": len(matches), "seconds": seconds}
-        row.update(pair_metrics(pair, matches, s0, s1, (w0, h0), _load_depth(pair)))
+        row.update(pair_metrics(pair, matches, s0, s1, image0.shape[1::-1], depth0))
+        if area != "none":
+            row.update(area_metrics(pair, areas, image0.shape, image1.shape, depth0))
         rows.append(row)
     bar.close()
     return {

@@ -1,0 +1,90 @@
+"""``a2pm bench match``: plain matching against the A2PM pipeline on the same pairs, warm.
+
+Both run in the same process on the same decoded images.  The pipeline runs
+every pair once untimed first, so that its caches (segmentations, dense
+descriptor maps) are warm and its models loaded: what is timed is the steady
+state of a service that has seen the images before.
+"""
+
+from __future__ import annotations
+
+import tempfile
+import time
+from collections import defaultdict
+
+import numpy as np
+
+from ..cache import Cache
+from ..point_matchers import available_matchers, get_matcher
+from .datasets import find_sets
+from .report import format_table
+from .runner import _load
+
+__all__ = ["register", "bench_match"]
+
+
+def bench_match(data: str, matcher: str = "xfeat_star", area: str = "dmesa", size: int = 640,
+                limit: int | None = None, device="auto", repeats: int = 1) -> dict:
+    from ..pipeline import Pipeline, match_whole
+
+    pairs = [p for s in find_sets(data) for p in s.pairs][:limit]
+    images = [(_load(p, "image0"), _load(p, "image1")) for p in pairs]
+    pm = get_matcher(matcher, device=device)
+    # a real cache in a scratch folder: warm requests are served from its memory LRU
+    scratch = tempfile.TemporaryDirectory(prefix="a2pm-bench-")
+    pipeline = Pipeline(device=device, cache=Cache(scratch.name))
+    for a, b in images:  # warm: models, caches
+        match_whole(pm, a, b, size)
+        pipeline.match(a, b, area=area, matcher=matcher, size=size)
+    plain, full, area_s = [], [], []
+    stages: dict[str, list[float]] = defaultdict(list)
+    for _ in range(repeats):
+        for a, b in images:
+            t0 = time.perf_counter()
+            match_whole(pm, a, b, size)
+            plain.append(time.perf_counter() - t0)
+            t0 = time.perf_counter()
+            r = pipeline.match(a, b, area=area, matcher=matcher, size=size)
+            full.append(time.perf_counter() - t0)
+            for k, v in r.timings.items():
+                stages[k].append(v)
+            area_s.append(r.timings.get("area_matching", 0.0))
+    p, f = float(np.mean(plain)), float(np.mean(full))
+    stats = pipeline.cache.stats()
+    pipeline.cache.close()
+    scratch.cleanup()
+    return {"plain_seconds_per_pair": p, "a2pm_seconds_per_pair": f, "ratio": f / p,
+            "area_seconds_per_pair": float(np.mean(area_s)),
+            "stages": {k: float(np.sum(v) / len(full)) for k, v in stages.items()},
+            "n_pairs": len(images), "matcher": matcher, "area": area, "size": size,
+            "cache": stats}
+
+
+def cmd_bench_match(args) -> int:
+    from .cli import write_json_atomic
+    out = bench_match(args.data, args.matcher, args.area, args.size, args.limit, args.device)
+    rows = [["plain " + out["matcher"], 1000 * out["plain_seconds_per_pair"], 1.0],
+            [f"{out['area']} + {out['matcher']}", 1000 * out["a2pm_seconds_per_pair"], out["ratio"]]]
+    print(format_table(["method", "ms/pair", "x plain"], rows))
+    print()
+    print(format_table(["stage (A2PM)", "ms/pair"],
+                       [[k, 1000 * v] for k, v in out["stages"].items()]))
+    print(f"\narea matching {1000 * out['area_seconds_per_pair']:.0f} ms/pair "
+          f"(target <= 500), A2PM / plain = {out['ratio']:.2f} (target <= 3), {out['n_pairs']} pairs")
+    if args.json:
+        write_json_atomic(args.json, out)
+    return 0
+
+
+def register(commands, bench) -> None:
+    from .cli import positive_int
+    from .runner import AREA_METHODS
+    p = bench.add_parser("match", help="time plain matching against the A2PM pipeline (warm)")
+    p.add_argument("--data", required=True)
+    p.add_argument("--matcher", default="xfeat_star", choices=available_matchers())
+    p.add_argument("--area", default="dmesa", choices=[a for a in AREA_METHODS if a != "none"])
+    p.add_argument("--size", type=positive_int, default=640)
+    p.add_argument("--limit", type=positive_int, default=None, help="first N pairs only")
+    p.add_argument("--device", default="auto")
+    p.add_argument("--json", metavar="OUT")
+    p.set_defaults(func=cmd_bench_match)

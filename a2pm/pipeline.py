@@ -1,0 +1,209 @@
+"""The A2PM pipeline: segment -> area graph -> area matching -> point matching -> fusion -> pose.
+
+``Pipeline`` holds what is worth keeping across calls (the content-addressed
+cache, the built point / area matchers); the networks themselves are loaded once
+per process by their modules.  ``match(...)`` is the one-call form.
+
+Every coordinate in the result is in pixels of the images as given (x right,
+y down).  ``size`` is the point matcher's input size throughout: the longer side
+of a whole image, the side of a square area crop.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from typing import Any, Mapping
+
+import numpy as np
+
+from .area_graph import AreaGraph
+from .area_matchers import available_area_matchers, get_area_matcher
+from .cache import Cache, NullCache, content_key
+from .config import merge_conf
+from .device import resolve_device
+from .errors import ConfigError
+from .fusion import AreaFusion, FusionResult
+from .geometry import (Pose, check_intrinsics, estimate_fundamental, estimate_pose,
+                       scale_intrinsics)
+from .image_io import check_image, longer_side_scale, resize_longer
+from .point_matchers import Matches, available_matchers, get_matcher
+from .segmentation import get_segmenter
+
+__all__ = ["Pipeline", "MatchResult", "match"]
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class MatchResult:
+    """What one image pair gives.
+
+    ``matches``: the fused matches, pixels of the images as given.  ``areas``: one
+    record per area pair (boxes, match count, kept, mean Sampson distance); empty
+    for ``area="none"``.  ``pose``: R, t (X1 = R X0 + t, |t| = 1) and the inlier
+    mask when K0 and K1 are given, else None; ``F``: the fundamental matrix when K
+    is missing.  ``fallback_used``: no area pair was kept and the whole-image
+    matches were returned.  ``timings``: seconds per stage; ``cache_hits``: per
+    cached product.
+    """
+
+    matches: Matches
+    areas: tuple = ()
+    pose: Pose | None = None
+    F: np.ndarray | None = None
+    fallback_used: bool = False
+    n_area_pairs: int = 0
+    timings: Mapping[str, float] = field(default_factory=dict)
+    cache_hits: Mapping[str, bool] = field(default_factory=dict)
+    settings: Mapping[str, Any] = field(default_factory=dict)
+
+
+class _Timer:
+    def __init__(self):
+        self.timings: dict[str, float] = {}
+
+    @contextmanager
+    def __call__(self, stage: str):
+        t0 = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.timings[stage] = self.timings.get(stage, 0.0) + time.perf_counter() - t0
+
+
+class Pipeline:
+    """Area-to-point matching with models and caches reused across calls."""
+
+    default_conf = {
+        "area": "dmesa",          # SPEC 5: DMESA, the training-free dense area matcher
+        "matcher": "xfeat_star",  # choice: the best plain matcher of docs/results.md on CPU
+        "segmenter": "mobilesam",  # SPEC 8: the only segmenter whose weights a package ships
+        "size": 640,              # paper: 480 ("small") or 640 ("large"); choice: 640, the eval default
+    }
+
+    def __init__(self, conf: Mapping[str, Any] | None = None, device="auto",
+                 cache: Cache | NullCache | None = None):
+        self.conf = merge_conf(self.default_conf, conf, owner="pipeline")
+        self.device = resolve_device(device)
+        self.cache = cache if cache is not None else Cache.disabled()
+        self._built: dict[tuple, Any] = {}
+
+    # -- parts, built once per distinct configuration -------------------------------------
+    def _part(self, kind: str, name: str, conf: Mapping[str, Any] | None):
+        key = (kind, name, tuple(sorted((conf or {}).items())))
+        if key not in self._built:
+            if kind == "matcher":
+                self._built[key] = get_matcher(name, conf, device=self.device)
+            elif kind == "area":
+                self._built[key] = get_area_matcher(name, conf, device=self.device, cache=self.cache)
+            elif kind == "segmenter":
+                self._built[key] = get_segmenter(name, conf, device=self.device)
+            else:
+                self._built[key] = AreaFusion(conf)
+        return self._built[key]
+
+    def segment(self, image: np.ndarray, segmenter: str | None = None,
+                conf: Mapping[str, Any] | None = None):
+        """Boxes of one image, cached by content; returns (segmentation, cache hit)."""
+        seg = self._part("segmenter", segmenter or self.conf["segmenter"], conf)
+        info = seg.describe()
+        key = content_key(image, f"segment:{info['name']}", info.get("conf", {}),
+                          str(info.get("version", "")))
+        return self.cache.get_or_compute(key, lambda: seg.segment(image))
+
+    def graph(self, image: np.ndarray, segmenter=None, conf=None, timer: _Timer | None = None):
+        timer = timer or _Timer()
+        with timer("segmentation"):
+            segmentation, hit = self.segment(image, segmenter, conf)
+        with timer("area_graph"):
+            graph = AreaGraph.build(segmentation.boxes, image_size=(image.shape[1], image.shape[0]))
+        return graph, hit
+
+    # -- the whole pipeline ------------------------------------------------------------------
+    def match(self, image0: np.ndarray, image1: np.ndarray, area: str | None = None,
+              matcher: str | None = None, K0=None, K1=None, size: int | None = None,
+              max_matches: int | None = None, matcher_conf: Mapping[str, Any] | None = None,
+              area_conf: Mapping[str, Any] | None = None,
+              fusion_conf: Mapping[str, Any] | None = None,
+              segmenter: str | None = None, segmenter_conf: Mapping[str, Any] | None = None
+              ) -> MatchResult:
+        area = self.conf["area"] if area is None else area
+        matcher_name = self.conf["matcher"] if matcher is None else matcher
+        size = self.conf["size"] if size is None else size
+        if area not in available_area_matchers():
+            raise ConfigError(f"unknown area method {area!r}; allowed: "
+                              f"{', '.join(available_area_matchers())}", field="area")
+        if matcher_name not in available_matchers():
+            raise ConfigError(f"unknown matcher {matcher_name!r}; allowed: "
+                              f"{', '.join(available_matchers())}", field="matcher")
+        if not isinstance(size, int) or isinstance(size, bool) or not 32 <= size <= 4096:
+            raise ConfigError(f"size must be a whole number of pixels in 32..4096, got {size!r}",
+                              field="size")
+        if max_matches is not None and (not isinstance(max_matches, int) or max_matches < 1):
+            raise ConfigError(f"max_matches must be a positive whole number, got {max_matches!r}",
+                              field="max_matches")
+        if (K0 is None) != (K1 is None):
+            raise ConfigError("give both K0 and K1, or neither", field="K1" if K1 is None else "K0")
+        if K0 is not None:
+            K0, K1 = check_intrinsics(K0, "K0"), check_intrinsics(K1, "K1")
+        image0, image1 = check_image(image0, "image0"), check_image(image1, "image1")
+        pm = self._part("matcher", matcher_name, matcher_conf)
+        timer = _Timer()
+        hits: dict[str, bool] = {}
+        records: tuple = ()
+        fallback = False
+        n_pairs = 0
+        if area == "none":
+            with timer("point_matching"):
+                matches = match_whole(pm, image0, image1, size)
+        else:
+            graph0, hits["segmentation0"] = self.graph(image0, segmenter, segmenter_conf, timer)
+            graph1, hits["segmentation1"] = self.graph(image1, segmenter, segmenter_conf, timer)
+            am = self._part("area", area, area_conf)
+            with timer("area_matching"):
+                pairs = am.match_areas(image0, image1, graph0, graph1)
+            n_pairs = len(pairs)
+            fusion = self._part("fusion", "gam", {"size": size, "global_size": size,
+                                                  **(fusion_conf or {})})
+            fused: FusionResult = fusion(pm, image0, image1, pairs, timings=timer.timings)
+            matches, records, fallback = fused.matches, fused.areas, fused.fallback_used
+        matches = matches.top(max_matches)
+        pose, F = None, None
+        with timer("pose"):
+            if K0 is not None:
+                pose = pose_at_size(matches, image0.shape, image1.shape, K0, K1, size)
+            else:
+                F = estimate_fundamental(matches.points0, matches.points1)[0]
+        settings = {"area": area, "matcher": matcher_name, "size": size, "max_matches": max_matches,
+                    "matcher_conf": dict(pm.conf)}
+        return MatchResult(matches=matches, areas=tuple(records), pose=pose, F=F,
+                           fallback_used=fallback, n_area_pairs=n_pairs, timings=dict(timer.timings),
+                           cache_hits=hits, settings=settings)
+
+
+def match_whole(pm, image0: np.ndarray, image1: np.ndarray, size: int) -> Matches:
+    """Plain matching: both images resized to longer side ``size``, matches in original pixels."""
+    a, s0 = resize_longer(image0, size)
+    b, s1 = resize_longer(image1, size)
+    m = pm.match(a, b)
+    return m.transformed(scale0=1 / s0, offset0=0.5 / s0 - 0.5, scale1=1 / s1, offset1=0.5 / s1 - 0.5)
+
+
+def pose_at_size(matches: Matches, shape0, shape1, K0, K1, size: int) -> Pose | None:
+    """The pose protocol: matches and K brought to the frame whose longer side is ``size``,
+    so that MAGSAC's 0.5 px threshold is in pixels of the point matcher's resolution."""
+    s0, s1 = longer_side_scale(shape0, size), longer_side_scale(shape1, size)
+    p0 = (matches.points0 + 0.5) * s0 - 0.5
+    p1 = (matches.points1 + 0.5) * s1 - 0.5
+    return estimate_pose(p0, p1, scale_intrinsics(K0, s0), scale_intrinsics(K1, s1))
+
+
+def match(image0: np.ndarray, image1: np.ndarray, area: str = "dmesa", matcher: str = "xfeat_star",
+          K0=None, K1=None, device="auto", cache: Cache | NullCache | None = None,
+          **settings) -> MatchResult:
+    """One-call form of :meth:`Pipeline.match` (models are still loaded once per process)."""
+    return Pipeline(device=device, cache=cache).match(image0, image1, area=area, matcher=matcher,
+                                                     K0=K0, K1=K1, **settings)

@@ -1,0 +1,82 @@
+"""The A2PM pipeline end to end on real pairs, and its answers to bad input."""
+
+import json
+
+import numpy as np
+import pytest
+
+from a2pm.cache import Cache
+from a2pm.errors import ConfigError, InputError
+from a2pm.geometry import pose_error_deg
+from a2pm.image_io import read_image
+from a2pm.pipeline import Pipeline, match_whole
+from a2pm.point_matchers import get_matcher
+
+
+@pytest.fixture(scope="module")
+def pipeline(tmp_path_factory):
+    return Pipeline(cache=Cache(tmp_path_factory.mktemp("cache")))
+
+
+@pytest.fixture(scope="module")
+def rgbd_pair(data_dir):
+    row = json.loads((data_dir / "rgbd" / "pairs.jsonl").read_text().splitlines()[0])
+    root = data_dir / "rgbd"
+    return read_image(root / row["image0"]), read_image(root / row["image1"]), row
+
+
+def test_area_none_equals_plain_matching(pipeline, rgbd_pair):
+    a, b, row = rgbd_pair
+    result = pipeline.match(a, b, area="none", matcher="xfeat", size=480)
+    plain = match_whole(get_matcher("xfeat"), a, b, 480)
+    assert np.array_equal(result.matches.points0, plain.points0)
+    assert np.array_equal(result.matches.points1, plain.points1)
+    assert result.areas == () and result.pose is None and result.F is not None
+
+
+def test_dmesa_end_to_end_pose_against_ground_truth(pipeline, rgbd_pair):
+    a, b, row = rgbd_pair
+    result = pipeline.match(a, b, area="dmesa", matcher="xfeat", size=480, K0=row["K0"], K1=row["K1"])
+    assert result.n_area_pairs > 0 and len(result.areas) == result.n_area_pairs
+    for rec in result.areas:  # boxes inside the images, in their pixels
+        assert 0 <= rec.box0[0] < rec.box0[2] <= a.shape[1] and 0 <= rec.box1[1] < rec.box1[3] <= b.shape[0]
+    assert len(result.matches) > 200
+    err_R, err_t = pose_error_deg(result.pose, np.array(row["T_0to1"]))
+    assert max(err_R, err_t) < 15.0
+    assert {"segmentation", "area_graph", "area_matching", "point_matching", "pose"} <= set(result.timings)
+    # the second call reuses the cached segmentations and gives the same answer
+    again = pipeline.match(a, b, area="dmesa", matcher="xfeat", size=480, K0=row["K0"], K1=row["K1"])
+    assert again.cache_hits == {"segmentation0": True, "segmentation1": True}
+    assert np.array_equal(again.matches.points0, result.matches.points0)
+
+
+def test_blank_images_give_zero_areas_and_a_well_formed_result(pipeline):
+    blank = np.full((480, 640, 3), 90, np.uint8)
+    result = pipeline.match(blank, blank, area="dmesa", matcher="sift")
+    assert result.n_area_pairs == 0 and result.areas == ()
+    assert result.fallback_used
+    assert len(result.matches) == 0 and result.F is None
+
+
+def test_identical_images(pipeline, rgbd_pair):
+    a, _, row = rgbd_pair
+    result = pipeline.match(a, a, area="dmesa", matcher="xfeat", size=480, K0=row["K0"], K1=row["K0"])
+    assert len(result.matches) > 200
+    d = np.linalg.norm(result.matches.points0 - result.matches.points1, axis=1)
+    assert np.median(d) < 1.0
+
+
+@pytest.mark.parametrize("kwargs,field", [
+    ({"K0": np.eye(2), "K1": np.eye(3)}, "K0"),
+    ({"K0": np.eye(3), "K1": np.zeros((3, 3))}, "K1"),
+    ({"K0": np.eye(3)}, "K1"),
+    ({"area": "magic"}, "area"),
+    ({"matcher": "superglue"}, "matcher"),
+    ({"size": 0}, "size"),
+    ({"max_matches": -1}, "max_matches"),
+])
+def test_bad_settings_are_clear_errors(pipeline, rgbd_pair, kwargs, field):
+    a, b, _ = rgbd_pair
+    with pytest.raises((InputError, ConfigError)) as exc:
+        pipeline.match(a, b, **kwargs)
+    assert exc.value.field == field
