@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import logging
+import os
 import sys
 
 from .errors import A2PMError
@@ -40,6 +41,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    # OpenMP threads that spin while waiting collapse torch's speed as soon as another
+    # process holds a core (measured: MobileSAM 20 s instead of 1.7 s per image); it must
+    # be set before torch is imported, which building the parser does.
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     args = build_parser().parse_args(argv)
     import cv2  # OpenCV warns on stderr about every broken image; our errors say it in one line
     cv2.setLogLevel(2 if not args.verbose else 3)  # 2 = errors only, 3 = warnings

@@ -3,12 +3,16 @@
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
+
+# before torch is imported: spinning OpenMP waits collapse speed on a shared 2-core machine
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
-DATA = Path(__import__("os").environ.get("A2PM_TEST_DATA", REPO.parent / "shared" / "data"))
+DATA = Path(os.environ.get("A2PM_TEST_DATA", REPO.parent / "shared" / "data"))
 
 
 def pytest_configure(config):

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import time
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
@@ -214,6 +215,7 @@ def run_segment_bench(data: str | Path, limit: int | None = None,
         "stock_grid": REFERENCE_GRID,
         "stock_from_cache": cached,
         "torch_threads": torch.get_num_threads(),
+        "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY", ""),
         "device": str(dev),
         "settings": ours.settings,
         "table": [],
@@ -245,7 +247,7 @@ def format_report(report: Mapping[str, Any]) -> str:
            "cache]" if report["stock_from_cache"] else ""),
         f"  cpu time: ours {report['cpu_seconds_per_image']:.2f} s/image, stock "
         f"{report['stock_cpu_seconds_per_image']:.2f} s/image ({report['torch_threads']} torch "
-        f"threads; the machine's other load does not count here)",
+        f"threads, OMP_WAIT_POLICY={report['omp_wait_policy'] or 'unset'})",
         f"  speed-up {report['speedup']:.1f}x wall, "
         f"{_ratio(report['stock_cpu_seconds_per_image'], report['cpu_seconds_per_image']):.1f}x "
         f"cpu; box recall {report['box_recall']:.3f} "
@@ -263,5 +265,6 @@ def format_report(report: Mapping[str, Any]) -> str:
                          f"{_ratio(stock_cpu, row['cpu_seconds_per_image']):7.1f}x "
                          f"{row['box_recall']:7.3f} {row['box_recall_large']:7.3f} "
                          f"{row['boxes_per_image']:6.1f} {row['prompts_per_image']:8.0f}")
-        lines.append("  (speedup column: by cpu time, robust to the machine's other load)")
+        lines.append("  (speedup column: stock cpu time / cpu time; less sensitive than wall time "
+                     "to other load on the machine)")
     return "\n".join(lines)

@@ -37,7 +37,7 @@ class MobileSamSegmenter(PointGridSegmenter):
                  "pred_iou_thresh": 0.8, "stability_thresh": 0.86},
         # GPU: the stock geometry, thresholds and the paper's 32x32 grid
         "quality": {"encoder_side": 1024, "pad_square": True, "mask_stride": 4,
-                    "points_per_side": 32, "points_per_batch": 256,
+                    "points_per_side": 32, "points_per_batch": 128,
                     "pred_iou_thresh": 0.88, "stability_thresh": 0.95},
     }
 
