@@ -21,7 +21,7 @@ import numpy as np
 
 from .area_graph import AreaGraph
 from .area_matchers import available_area_matchers, get_area_matcher
-from .cache import Cache, NullCache, content_key
+from .cache import Cache, NullCache
 from .config import merge_conf
 from .device import resolve_device
 from .errors import ConfigError
@@ -109,10 +109,7 @@ class Pipeline:
                 conf: Mapping[str, Any] | None = None):
         """Boxes of one image, cached by content; returns (segmentation, cache hit)."""
         seg = self._part("segmenter", segmenter or self.conf["segmenter"], conf)
-        info = seg.describe()
-        key = content_key(image, f"segment:{info['name']}", info.get("conf", {}),
-                          str(info.get("version", "")))
-        return self.cache.get_or_compute(key, lambda: seg.segment(image))
+        return self.cache.get_or_compute(seg.cache_key(image), lambda: seg.segment(image))
 
     def graph(self, image: np.ndarray, segmenter=None, conf=None, timer: _Timer | None = None):
         timer = timer or _Timer()
