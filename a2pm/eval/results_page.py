@@ -57,8 +57,8 @@ def render_results_page(results: list[dict], command: str) -> str:
         "confidence 0.99999, 10000 iterations) and `recoverPose`; pose error = max(R, t direction) "
         "in degrees; AUC of the error curve at 5/10/20 degrees. AUCs and shares are percent. "
         "Homographies (3 px) and fundamental matrices (1 px) with MAGSAC++ in the resized frame, "
-        "judged in the original frame. `ms/pair` times the point matching alone (images decoded, "
-        "models warm).", "",
+        "judged in the original frame. `ms/pair` times the matching of decoded full-size images "
+        "(resizing included, models warm, decoding and metrics excluded).", "",
     ]
     for data, rs in by_set.items():
         name = Path(data).name
