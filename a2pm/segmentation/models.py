@@ -22,7 +22,7 @@ import torch
 
 from ..errors import ConfigError, ModelError
 
-__all__ = ["mobilesam_checkpoint", "load_mobilesam", "load_sam", "load_sam2", "file_digest",
+__all__ = ["mobilesam_checkpoint", "load_mobilesam", "load_sam", "load_sam2", "file_digest", "checkpoint_version",
            "build_sam_vit",
            "SAM_VARIANTS", "SAM2_VARIANTS", "model_package"]
 
@@ -149,6 +149,15 @@ def load_mobilesam(device: torch.device, checkpoint: str | Path | None = None) -
         return _finish(model, device)
 
     return _cached(("mobilesam", str(path), str(device)), build)
+
+
+def checkpoint_version(tag: str, path: str | Path) -> str:
+    """``tag:file name:digest`` of a user checkpoint ("missing" when it cannot be read)."""
+    path = Path(path)
+    try:
+        return f"{tag}:{path.name}:{file_digest(path)}"
+    except OSError:
+        return f"{tag}:{path.name}:missing"
 
 
 def file_digest(path: str | Path) -> str:

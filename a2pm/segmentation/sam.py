@@ -9,13 +9,12 @@ SAM's thresholds); the boxes come from the same area generator as MobileSAM's.
 
 from __future__ import annotations
 
-from pathlib import Path
 from typing import Any, ClassVar, Mapping
 
 import torch
 
 from ..errors import ConfigError, ModelError
-from .models import SAM_VARIANTS, file_digest, load_sam
+from .models import SAM_VARIANTS, checkpoint_version, load_sam
 from .point_grid import GRID_CONF, PointGridSegmenter
 
 __all__ = ["SamSegmenter"]
@@ -45,11 +44,7 @@ class SamSegmenter(PointGridSegmenter):
 
     @property
     def model_version(self) -> str:
-        path = Path(self.conf["checkpoint"])
-        try:
-            return f"{self.conf['variant']}:{path.name}:{file_digest(path)}"
-        except OSError:
-            return f"{self.conf['variant']}:{path.name}:missing"
+        return checkpoint_version(self.conf["variant"], self.conf["checkpoint"])
 
     def _load(self) -> torch.nn.Module:
         return load_sam(self.conf["variant"], self.conf["checkpoint"], self.device)

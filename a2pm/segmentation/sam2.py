@@ -18,7 +18,7 @@ import torch
 from ..errors import ConfigError, ModelError
 from .base import COMMON_CONF, Segmenter, _Run
 from .boxes import box_nms, component_boxes
-from .models import file_digest, load_sam2, model_package
+from .models import checkpoint_version, load_sam2, model_package
 
 __all__ = ["Sam2Segmenter"]
 
@@ -57,11 +57,7 @@ class Sam2Segmenter(Segmenter):
 
     @property
     def model_version(self) -> str:
-        path = Path(self.conf["checkpoint"])
-        try:
-            return f"{Path(str(self.conf['config'])).name}:{path.name}:{file_digest(path)}"
-        except OSError:
-            return f"{self.conf['config']}:{path.name}:missing"
+        return checkpoint_version(Path(str(self.conf["config"])).name, self.conf["checkpoint"])
 
     def _generator(self):
         if self._mask_generator is None:
