@@ -56,6 +56,7 @@ import torch
 from ..area_graph import AreaGraph
 from ..errors import ConfigError
 from ..point_matchers.base import Matches
+from ..segmentation.boxes import box_iou
 from .base import AreaMatch, AreaMatcher
 from .coarse import CoarseMatcher, DenseFeatures, gray_float, points_in_box
 from .gmm import Mixtures, density_grid, em_diagonal, largest_component_box, pack, \
@@ -67,21 +68,6 @@ logger = logging.getLogger(__name__)
 
 _COARSE_KEYS = tuple(CoarseMatcher.default_conf)
 PATCH_MULTIPLE = 32  # working sizes are multiples of 32, so the grid stride must divide 32
-
-
-def box_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """IoU of every box of ``a`` (N x 4) with every box of ``b`` (M x 4): N x M."""
-    a = np.asarray(a, dtype=np.float64).reshape(-1, 4)
-    b = np.asarray(b, dtype=np.float64).reshape(-1, 4)
-    iw = np.clip(np.minimum(a[:, None, 2], b[None, :, 2])
-                 - np.maximum(a[:, None, 0], b[None, :, 0]), 0, None)
-    ih = np.clip(np.minimum(a[:, None, 3], b[None, :, 3])
-                 - np.maximum(a[:, None, 1], b[None, :, 1]), 0, None)
-    inter = iw * ih
-    area_a = (a[:, 2] - a[:, 0]) * (a[:, 3] - a[:, 1])
-    area_b = (b[:, 2] - b[:, 0]) * (b[:, 3] - b[:, 1])
-    union = area_a[:, None] + area_b[None, :] - inter
-    return np.where(union > 0, inter / np.where(union > 0, union, 1), 0.0)
 
 
 class DMESA(AreaMatcher):

@@ -88,9 +88,19 @@ def cmd_results(args) -> int:
     sets = find_sets(args.data)
     built = [get_matcher(m, device=args.device) for m in matchers]
     pipeline = _pipeline(args) if areas != ["none"] else None
-    results = [evaluate_set(s, m, size=size, area=area, progress=not args.no_progress,
-                            pipeline=pipeline)
-               for s in sets for m in built for size in sizes for area in areas]
+    def run(s, m, size, area):
+        saved = Path(args.runs_dir) / f"{s.name}__{m.name}__{area}__{size}.json" \
+            if args.runs_dir else None
+        if saved is not None and saved.is_file():  # a finished run of an earlier invocation
+            return json.loads(saved.read_text())
+        result = evaluate_set(s, m, size=size, area=area, progress=not args.no_progress,
+                              pipeline=pipeline)
+        if saved is not None:
+            write_json_atomic(saved, result)
+        return result
+
+    results = [run(s, m, size, area) for s in sets for m in built for size in sizes
+               for area in areas]
     write_results_page(args.out, results, command=" ".join(["a2pm", *sys.argv[1:]]))
     print(f"wrote {args.out} ({len(results)} runs)")
     return 0
@@ -120,6 +130,9 @@ def register(commands, bench) -> None:
     r.add_argument("--area", nargs="+", choices=AREA_METHODS, help="area methods (default none)")
     r.add_argument("--device", default="auto")
     r.add_argument("--no-progress", action="store_true")
+    r.add_argument("--runs-dir", metavar="DIR",
+                   help="keep each run's JSON here; a run whose JSON is already there is not redone "
+                        "(delete the folder to start over)")
     _cache_args(r)
     r.set_defaults(func=cmd_results)
 

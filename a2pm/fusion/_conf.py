@@ -19,16 +19,30 @@ default_conf: Mapping[str, Any] = {
                             # zero-padded bottom/right ("pad", the reference code's padding modes)
     "inside": "area",       # choice: keep matches inside the ORIGINAL area boxes ("area"; the
                             # reference code's reject_out_area_flag) or inside the crop windows ("crop")
+    "max_areas": 2,         # choice: point-match at most this many area pairs (None: all); each crop
+                            # costs about one whole-image match (fusion/select.py).  xfeat_star@640,
+                            # AUC@10 rgbd / kitti: 2 areas 81.5 / 82.4 at 3.8 / 3.2 s per pair,
+                            # 4 areas 81.0 / 83.3 at 6.1 / 4.5 s (plain 85.3 / 82.2)
+    "select_overlap": 0.5,  # choice: skip a pair whose box overlaps a better pair's box more (the
+                            # intersection over the smaller box: nested areas crowd one spot)
     "batch_size": 8,        # choice: crops per matcher.match_batch call (memory bound, not a result)
     # --- GAM (SPEC 6, from SGAM) ---
     "min_matches": 100,     # SPEC 6: an area pair needs more than 100 matches to fit F
     "min_inliers": 100,     # reference code: ... and more than 100 F inliers (random matches fail)
     "f_threshold_px": 1.0,  # SPEC 6: MAGSAC++ with 1 px, in full-image pixels
     "phi": 3.5,             # paper Table "Area matching": phi = 3.5 best; tau = phi * mean_i d_i
-    "consistency": "median",  # choice: consistency of area i = median over the areas j of the mean
-                            # Sampson distance of j's inliers under F_i ("median"), robust to one wrong
-                            # area; "mean" pools all areas' inliers (SPEC 6 step 3 / reference code
-                            # literally), where one wrong area with many inliers sinks every area
+    "consistency": "global",  # choice: consistency of area i = median Sampson distance of its
+                            # inliers under F_g, the F of the whole-image matches ("global"; F_g also
+                            # screens the global matches in step 4).  "consensus": F fitted on all
+                            # fitted areas' inliers and the global matches together.  "median":
+                            # median over the areas j of the mean Sampson distance of j's inliers
+                            # under F_i; "mean" pools all areas' inliers under F_i (SPEC 6 step 3 /
+                            # reference code literally), where one wrong area with many inliers sinks
+                            # every area.  Why: an F_i from one 100-200 px area extrapolates badly, so
+                            # "median"/"mean" dropped right areas and one lone kept area's F_i pulled
+                            # in wrong global matches; area matches are ~5x denser per axis than
+                            # whole-image ones, so in "consensus" they outvote the rest (KITTI
+                            # xfeat_star@640 AUC@10: consensus 74.3, global 83.3, plain 82.2)
     # --- global match collection (SPEC 6 step 4) ---
     "occupancy": 0.6,       # paper "Match fusion": occupancy ratio 0.6
     "global_factor": 2.0,   # SPEC 6 / reference code: global matches within 2x the mean Sampson distance
@@ -39,7 +53,7 @@ default_conf: Mapping[str, Any] = {
 }
 
 _CHOICES = {"fit": ("stretch", "pad"), "inside": ("area", "crop"),
-            "consistency": ("median", "mean")}
+            "consistency": ("global", "consensus", "median", "mean")}
 _POSITIVE = ("size", "aspect_ratio", "crop_scale", "batch_size", "f_threshold_px", "phi",
              "global_factor", "global_size")
 
@@ -54,6 +68,14 @@ def make_conf(overrides: Mapping[str, Any] | None = None) -> Mapping[str, Any]:
     for key in _POSITIVE:
         if not conf[key] > 0:
             raise ConfigError(f"'{key}' must be positive, got {conf[key]!r}", field=key)
+    if conf["max_areas"] is not None and (isinstance(conf["max_areas"], bool)
+                                          or not isinstance(conf["max_areas"], int)
+                                          or conf["max_areas"] < 1):
+        raise ConfigError(f"'max_areas' must be a positive whole number or None, got "
+                          f"{conf['max_areas']!r}", field="max_areas")
+    if not 0.0 < conf["select_overlap"] <= 1.0:
+        raise ConfigError(f"'select_overlap' must lie in (0, 1], got {conf['select_overlap']!r}",
+                          field="select_overlap")
     for key in ("min_matches", "min_inliers", "dedup_px"):
         if conf[key] < 0:
             raise ConfigError(f"'{key}' must not be negative, got {conf[key]!r}", field=key)

@@ -12,6 +12,7 @@ from ..image_io import check_image
 from ._conf import default_conf, make_conf
 from .gam import FusionResult, GlobalMatches, geometric_area_matching
 from .matching import match_area_pairs_detailed, match_global
+from .select import select_area_pairs
 
 log = logging.getLogger(__name__)
 
@@ -42,6 +43,8 @@ class AreaFusion:
         ``global_matches``: whole-image matches in full-image pixels, or a callable, or
         None to let ``matcher`` compute them at ``conf["global_size"]`` only when GAM needs
         them (collection or fallback).
+        Only the pairs :func:`~a2pm.fusion.select.select_area_pairs` picks are matched
+        (``max_areas``, ``select_overlap``); ``FusionResult.areas`` lists those.
         ``timings``: when given, seconds are added under ``point_matching`` (the area
         crops), ``global_matching`` (whole images, only if needed) and ``fusion`` (GAM).
         """
@@ -55,6 +58,9 @@ class AreaFusion:
                 timings[stage] = timings.get(stage, 0.0) + time.perf_counter() - t0
 
         image0, image1 = check_image(image0, "image0"), check_image(image1, "image1")
+        area_pairs = [] if area_pairs is None else list(area_pairs)
+        chosen = select_area_pairs(area_pairs, self.conf["max_areas"], self.conf["select_overlap"])
+        area_pairs = [area_pairs[i] for i in chosen]
         per_area = timed("point_matching", match_area_pairs_detailed, matcher, image0, image1,
                          area_pairs, conf=self.conf)
         if global_matches is None:

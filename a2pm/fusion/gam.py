@@ -120,6 +120,29 @@ def _resolve(global_matches: GlobalMatches) -> Matches:
     return g
 
 
+def _consensus(inliers: Sequence[Matches], global_matches: Matches, thr: float):
+    """F fitted on every fitted area's inliers and the whole-image matches together: the
+    geometry most matches agree on, against which each area is judged ("consensus")."""
+    pooled = _concat(list(inliers) + [global_matches])
+    if len(pooled) < 8:
+        return None
+    F, mask = estimate_fundamental(pooled.points0, pooled.points1, threshold_px=thr)
+    return F if F is not None and mask.sum() >= 8 else None
+
+
+def _once(global_matches: GlobalMatches) -> GlobalMatches:
+    """A callable giving the global matches, called at most once; values pass through."""
+    if not callable(global_matches):
+        return global_matches
+    memo: list = []
+
+    def get():
+        if not memo:
+            memo.append(global_matches())
+        return memo[0]
+    return get
+
+
 def _check_shape(shape, field: str) -> tuple[int, int]:
     try:
         h, w = int(shape[0]), int(shape[1])
@@ -151,6 +174,7 @@ def geometric_area_matching(area_matches: Sequence[Matches | None], boxes: Seque
             raise InputError(f"area_matches[{i}] must be Matches or None, got {type(m).__name__}",
                              field="area_matches")
     boxes = parse_area_pairs(list(boxes))
+    global_matches = _once(global_matches)
     windows = list(windows) if windows is not None else [None] * len(boxes)
     thr = conf["f_threshold_px"]
 
@@ -175,13 +199,21 @@ def geometric_area_matching(area_matches: Sequence[Matches | None], boxes: Seque
                 status.append("fitted")
 
     # steps 2-3: tau and the consistency of each fitted area
-    tau, consistency = None, {}
+    tau, consistency, consensus = None, {}, None
     if fits:
         tau = conf["phi"] * float(np.mean([d for _, _, d in fits.values()]))
         inliers = [inl for _, inl, _ in fits.values()]
-        pooled = _concat(inliers)
-        for i, (F, _, _) in fits.items():
-            if conf["consistency"] == "mean":
+        if conf["consistency"] in ("consensus", "global"):
+            g = _resolve(global_matches)
+            consensus = _consensus([] if conf["consistency"] == "global" else inliers, g, thr)
+            if consensus is None and conf["consistency"] == "global":
+                consensus = _consensus(inliers, g, thr)
+        for i, (F, inl, _) in fits.items():
+            if consensus is not None:
+                consistency[i] = float(np.median(sampson_distance(consensus, inl.points0,
+                                                                  inl.points1)))
+            elif conf["consistency"] == "mean":
+                pooled = _concat(inliers)
                 consistency[i] = float(sampson_distance(F, pooled.points0, pooled.points1).mean())
             else:
                 per_area = [sampson_distance(F, m.points0, m.points1).mean() for m in inliers]
@@ -210,9 +242,13 @@ def geometric_area_matching(area_matches: Sequence[Matches | None], boxes: Seque
     # step 4: global match collection when the kept areas cover little of either image
     collected, n_added, extra = False, 0, Matches.empty()
     if occ0 <= conf["occupancy"] or occ1 <= conf["occupancy"]:
-        F, mask = estimate_fundamental(fused.points0, fused.points1, threshold_px=thr)
+        if consensus is not None:  # the model every kept area agreed with
+            F = consensus
+            mask = sampson_distance(F, fused.points0, fused.points1) <= thr
+        else:
+            F, mask = estimate_fundamental(fused.points0, fused.points1, threshold_px=thr)
         g = _resolve(global_matches) if F is not None else Matches.empty()
-        if F is not None and len(g):
+        if F is not None and len(g) and mask.any():
             inl = fused.select(mask)
             mean_sd = float(sampson_distance(F, inl.points0, inl.points1).mean())
             d = sampson_distance(F, g.points0, g.points1)

@@ -268,10 +268,13 @@ def test_global_collection_adds_only_consistent_matches(scene):
     from_bad = np.isin(added.points0[:, 0], bad.points0[:, 0]).sum()
     from_good = np.isin(added.points0[:, 0], good.points0[:, 0]).sum()
     assert from_good >= 0.6 * len(good) and from_bad <= 0.02 * len(bad)
-    # areas covering more than the occupancy ratio of both images: no collection, no global PM
-    glob.calls = 0
-    r = geometric_area_matching(ms, boxes, (H, W), (H, W), glob, conf={"occupancy": 0.05})
-    assert not r.global_collected and r.n_global_added == 0 and glob.calls == 0
+    # areas covering more than the occupancy ratio of both images: no collection; the global
+    # matches are asked for once (the consensus F), and not at all by the "median" consistency
+    for consistency, calls in (("consensus", 1), ("median", 0)):
+        glob.calls = 0
+        r = geometric_area_matching(ms, boxes, (H, W), (H, W), glob,
+                                    conf={"occupancy": 0.05, "consistency": consistency})
+        assert not r.global_collected and r.n_global_added == 0 and glob.calls == calls
 
 
 def test_overlapping_areas_do_not_duplicate_matches(scene):
@@ -368,7 +371,7 @@ def test_degenerate_boxes_are_skipped_not_fatal(kitti):
     img0, img1, _ = kitti
     pairs = [KITTI_PAIRS[0], ((300, 100, 300, 200), (300, 100, 340, 200)),
              ((2000, 0, 2100, 100), (0, 0, 50, 50)), ((np.nan, 0, 10, 10), (0, 0, 10, 10))]
-    r = AreaFusion()(SIFTMatcher(), img0, img1, pairs)
+    r = AreaFusion({"max_areas": None, "select_overlap": 1.0})(SIFTMatcher(), img0, img1, pairs)
     assert [a.status for a in r.areas][1:] == ["invalid_box"] * 3
     assert r.areas[0].kept and not r.fallback_used
     with pytest.raises(InputError):

@@ -7,6 +7,7 @@ import pytest
 
 from a2pm.cache import Cache
 from a2pm.errors import ConfigError, InputError
+from a2pm.fusion import AreaFusion
 from a2pm.geometry import pose_error_deg
 from a2pm.image_io import read_image
 from a2pm.pipeline import Pipeline, match_whole
@@ -37,7 +38,7 @@ def test_area_none_equals_plain_matching(pipeline, rgbd_pair):
 def test_dmesa_end_to_end_pose_against_ground_truth(pipeline, rgbd_pair):
     a, b, row = rgbd_pair
     result = pipeline.match(a, b, area="dmesa", matcher="xfeat", size=480, K0=row["K0"], K1=row["K1"])
-    assert result.n_area_pairs > 0 and len(result.areas) == result.n_area_pairs
+    assert 0 < len(result.areas) == min(result.n_area_pairs, AreaFusion.default_conf["max_areas"])
     for rec in result.areas:  # boxes inside the images, in their pixels
         assert 0 <= rec.box0[0] < rec.box0[2] <= a.shape[1] and 0 <= rec.box1[1] < rec.box1[3] <= b.shape[0]
     assert len(result.matches) > 200

@@ -1,0 +1,53 @@
+"""Which area pairs get point-matched: the best-scored, without near-duplicates, at most N.
+
+Point matching an area crop costs about as much as matching the whole image at the
+same input size (a 640x640 crop has 1.3x the pixels of a 640x480 image), so the
+number of crops decides the pipeline's cost.  DMESA finds 10-20 area pairs on a
+640x480 pair, many of them nested or overlapping (both directions, several graph
+levels).  Greedy selection: best score first, a pair is skipped when either of its
+boxes overlaps (intersection over the smaller box) more than ``overlap`` with
+the same side of a pair already taken, and selection stops at ``max_areas``.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from .boxes import parse_area_pairs
+
+__all__ = ["select_area_pairs", "containment"]
+
+
+def containment(boxes: np.ndarray) -> np.ndarray:
+    """N x N: the intersection of boxes i and j over the smaller of the two areas (1 when one
+    holds the other; IoU would call a small box inside a large one a weak overlap)."""
+    b = np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
+    area = np.clip(b[:, 2] - b[:, 0], 0, None) * np.clip(b[:, 3] - b[:, 1], 0, None)
+    wh = np.clip(np.minimum(b[:, None, 2:], b[None, :, 2:]) - np.maximum(b[:, None, :2], b[None, :, :2]),
+                 0, None)
+    smaller = np.minimum(area[:, None], area[None, :])
+    return np.where(smaller > 0, wh[..., 0] * wh[..., 1] / np.where(smaller > 0, smaller, 1), 0.0)
+
+
+def select_area_pairs(area_pairs: Any, max_areas: int | None, overlap: float) -> list[int]:
+    """Indices (in input order) of the pairs to match.  ``area_pairs``: what
+    :func:`~a2pm.fusion.boxes.parse_area_pairs` accepts; a pair's score is its ``.score``
+    when it has one (else 1, input order breaks ties).  ``max_areas`` None: no cap."""
+    items = [] if area_pairs is None else list(area_pairs)
+    parsed = parse_area_pairs(items)
+    if not parsed:
+        return []
+    scores = np.array([float(getattr(p, "score", 1.0)) for p in items])
+    boxes0 = np.array([b0 for b0, _ in parsed])
+    boxes1 = np.array([b1 for _, b1 in parsed])
+    over0, over1 = containment(boxes0), containment(boxes1)
+    taken: list[int] = []
+    for i in np.argsort(-scores, kind="stable"):
+        if max_areas is not None and len(taken) >= max_areas:
+            break
+        if taken and (over0[i, taken].max() > overlap or over1[i, taken].max() > overlap):
+            continue
+        taken.append(int(i))
+    return sorted(taken)
