@@ -111,6 +111,22 @@ class Pipeline:
         seg = self._part("segmenter", segmenter or self.conf["segmenter"], conf)
         return self.cache.get_or_compute(seg.cache_key(image), lambda: seg.segment(image))
 
+    def prepare(self, image: np.ndarray, area: str | None = None,
+                area_conf: Mapping[str, Any] | None = None, segmenter: str | None = None,
+                segmenter_conf: Mapping[str, Any] | None = None) -> dict[str, bool]:
+        """Compute (or find) everything cached per image for ``area``: its segmentation and
+        the area matcher's per-image products.  Returns which were already cached."""
+        area = self.conf["area"] if area is None else area
+        if area not in available_area_matchers():
+            raise ConfigError(f"unknown area method {area!r}; allowed: "
+                              f"{', '.join(available_area_matchers())}", field="area")
+        image = check_image(image, "image")
+        if area == "none":
+            return {}
+        _, hit = self.segment(image, segmenter, segmenter_conf)
+        self._part("area", area, area_conf).prepare(image)
+        return {"segmentation": hit}
+
     def graph(self, image: np.ndarray, segmenter=None, conf=None, timer: _Timer | None = None):
         timer = timer or _Timer()
         with timer("segmentation"):

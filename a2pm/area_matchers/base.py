@@ -125,6 +125,10 @@ class AreaMatcher:
                graph1: AreaGraph, timings: dict[str, float]) -> list[AreaMatch]:
         raise NotImplementedError
 
+    def prepare(self, image: np.ndarray) -> None:
+        """Compute and cache what this matcher keeps per image (nothing by default), so
+        that a later ``match_areas`` with the image finds it in the cache."""
+
     def describe(self) -> dict:
         return {"name": self.name, "conf": dict(self.conf), "device": str(self.device)}
 

@@ -111,6 +111,11 @@ class DMESA(AreaMatcher):
             raise ConfigError(f"grid_stride must divide {PATCH_MULTIPLE}", field="grid_stride")
         self.coarse = CoarseMatcher({k: c[k] for k in _COARSE_KEYS}, self.device, self.cache)
 
+    def prepare(self, image: np.ndarray) -> None:
+        """The image's dense descriptor map, into the cache."""
+        with torch.inference_mode():
+            self.coarse.image_features(image)
+
     # ------------------------------------------------------------------ flow
     def _match(self, image0: np.ndarray, image1: np.ndarray, graph0: AreaGraph,
                graph1: AreaGraph, timings: dict[str, float]) -> list[AreaMatch]:

@@ -3,7 +3,9 @@
 Both run in the same process on the same decoded images.  The pipeline runs
 every pair once untimed first, so that its caches (segmentations, dense
 descriptor maps) are warm and its models loaded: what is timed is the steady
-state of a service that has seen the images before.
+state of a service that has seen the images before.  "Plain" is the pipeline with
+``area="none"``: the same output (matches, and F since no K is given), so the
+ratio compares like with like; the bare matcher call is reported beside it.
 """
 
 from __future__ import annotations
@@ -24,7 +26,9 @@ __all__ = ["register", "bench_match"]
 
 
 def bench_match(data: str, matcher: str = "xfeat_star", area: str = "dmesa", size: int = 640,
-                limit: int | None = None, device="auto", repeats: int = 1) -> dict:
+                limit: int | None = None, device="auto", repeats: int = 1,
+                max_areas: int | None = None) -> dict:
+    from ..fusion import default_conf as fusion_defaults
     from ..pipeline import Pipeline, match_whole
 
     pairs = [p for s in find_sets(data) for p in s.pairs][:limit]
@@ -33,19 +37,28 @@ def bench_match(data: str, matcher: str = "xfeat_star", area: str = "dmesa", siz
     # a real cache in a scratch folder: warm requests are served from its memory LRU
     scratch = tempfile.TemporaryDirectory(prefix="a2pm-bench-")
     pipeline = Pipeline(device=device, cache=Cache(scratch.name))
+    fusion_conf = {} if max_areas is None else {"max_areas": max_areas}
+
+    def a2pm(a, b):
+        return pipeline.match(a, b, area=area, matcher=matcher, size=size, fusion_conf=fusion_conf)
+
     for a, b in images:  # warm: models, caches
         match_whole(pm, a, b, size)
-        pipeline.match(a, b, area=area, matcher=matcher, size=size)
-    plain, full, area_s = [], [], []
+        a2pm(a, b)
+    bare, plain, full, area_s, n_areas = [], [], [], [], []
     stages: dict[str, list[float]] = defaultdict(list)
     for _ in range(repeats):
         for a, b in images:
             t0 = time.perf_counter()
             match_whole(pm, a, b, size)
+            bare.append(time.perf_counter() - t0)
+            t0 = time.perf_counter()
+            pipeline.match(a, b, area="none", matcher=matcher, size=size)
             plain.append(time.perf_counter() - t0)
             t0 = time.perf_counter()
-            r = pipeline.match(a, b, area=area, matcher=matcher, size=size)
+            r = a2pm(a, b)
             full.append(time.perf_counter() - t0)
+            n_areas.append((r.n_area_pairs, len(r.areas)))
             for k, v in r.timings.items():
                 stages[k].append(v)
             area_s.append(r.timings.get("area_matching", 0.0))
@@ -57,20 +70,29 @@ def bench_match(data: str, matcher: str = "xfeat_star", area: str = "dmesa", siz
             "area_seconds_per_pair": float(np.mean(area_s)),
             "stages": {k: float(np.sum(v) / len(full)) for k, v in stages.items()},
             "n_pairs": len(images), "matcher": matcher, "area": area, "size": size,
+            "matcher_seconds_per_pair": float(np.mean(bare)),
+            "area_pairs_found_per_pair": float(np.mean([n for n, _ in n_areas])),
+            "area_pairs_matched_per_pair": float(np.mean([k for _, k in n_areas])),
+            "max_areas": fusion_conf.get("max_areas", fusion_defaults["max_areas"]),
             "cache": stats}
 
 
 def cmd_bench_match(args) -> int:
     from .cli import write_json_atomic
-    out = bench_match(args.data, args.matcher, args.area, args.size, args.limit, args.device)
-    rows = [["plain " + out["matcher"], 1000 * out["plain_seconds_per_pair"], 1.0],
+    out = bench_match(args.data, args.matcher, args.area, args.size, args.limit, args.device,
+                      max_areas=args.max_areas)
+    rows = [["matcher call " + out["matcher"], 1000 * out["matcher_seconds_per_pair"],
+             out["matcher_seconds_per_pair"] / out["plain_seconds_per_pair"]],
+            ["plain " + out["matcher"] + " (pipeline, area none)", 1000 * out["plain_seconds_per_pair"], 1.0],
             [f"{out['area']} + {out['matcher']}", 1000 * out["a2pm_seconds_per_pair"], out["ratio"]]]
     print(format_table(["method", "ms/pair", "x plain"], rows))
     print()
     print(format_table(["stage (A2PM)", "ms/pair"],
                        [[k, 1000 * v] for k, v in out["stages"].items()]))
     print(f"\narea matching {1000 * out['area_seconds_per_pair']:.0f} ms/pair "
-          f"(target <= 500), A2PM / plain = {out['ratio']:.2f} (target <= 3), {out['n_pairs']} pairs")
+          f"(target <= 500), A2PM / plain = {out['ratio']:.2f} (target <= 3), {out['n_pairs']} pairs; "
+          f"area pairs found {out['area_pairs_found_per_pair']:.1f}, point-matched "
+          f"{out['area_pairs_matched_per_pair']:.1f} per pair (max_areas {out['max_areas']})")
     if args.json:
         write_json_atomic(args.json, out)
     return 0
@@ -86,5 +108,7 @@ def register(commands, bench) -> None:
     p.add_argument("--size", type=positive_int, default=640)
     p.add_argument("--limit", type=positive_int, default=None, help="first N pairs only")
     p.add_argument("--device", default="auto")
+    p.add_argument("--max-areas", type=positive_int, default=None,
+                   help="area pairs point-matched per image pair (default: the fusion's, 2)")
     p.add_argument("--json", metavar="OUT")
     p.set_defaults(func=cmd_bench_match)

@@ -42,6 +42,34 @@ def _by_source_table(results: list[dict]) -> str:
     return format_table(headers, rows, True)
 
 
+#: the headline figure of each kind and whether higher is better
+_HEADLINE = {"pose": ("auc10", "AUC@10", True), "rectified": ("auc10", "AUC@10", True),
+             "homography": ("median_transfer_px", "median transfer px", False),
+             "fundamental": ("median_epi_px", "median epi px", False)}
+
+
+def _versus_plain_table(results: list[dict]) -> str:
+    """Each area method against plain matching with the same matcher and size, every set."""
+    plain = {(r["data"], r["matcher"], r["size"]): r for r in results if r["area"] == "none"}
+    rows = []
+    for r in results:
+        base = plain.get((r["data"], r["matcher"], r["size"]))
+        if r["area"] == "none" or base is None:
+            continue
+        key, label, higher = _HEADLINE[r["kind"]]
+        a, b = base["summary"].get(key), r["summary"].get(key)
+        delta = None if a is None or b is None else b - a
+        better = None if delta is None else (delta > 0 if higher else delta < 0)
+        rows.append([Path(r["data"]).name, r["matcher"], r["size"], r["area"], label, a, b, delta,
+                     "better" if better else ("same" if delta == 0 else "worse"),
+                     r["seconds_per_pair"] / base["seconds_per_pair"]])
+    if not rows:
+        return ""
+    headers = ["set", "matcher", "size", "area", "figure", "plain", "A2PM", "change", "",
+               "time x plain"]
+    return format_table(headers, rows, True)
+
+
 def render_results_page(results: list[dict], command: str) -> str:
     by_set: dict[str, list[dict]] = defaultdict(list)
     for r in results:
@@ -58,8 +86,16 @@ def render_results_page(results: list[dict], command: str) -> str:
         "in degrees; AUC of the error curve at 5/10/20 degrees. AUCs and shares are percent. "
         "Homographies (3 px) and fundamental matrices (1 px) with MAGSAC++ in the resized frame, "
         "judged in the original frame. `ms/pair` times the matching of decoded full-size images "
-        "(resizing included, models warm, decoding and metrics excluded).", "",
+        "(resizing included, models warm, decoding and metrics excluded); for area methods the "
+        "per-image products (segmentation, DMESA's descriptor maps) are cached first, as in a "
+        "service that has seen the images (they cost once per image, not per pair).", "",
     ]
+    versus = _versus_plain_table(results)
+    if versus:
+        lines += ["## Area-to-point matching against plain matching", "",
+                  "The same matcher at the same size, alone (`none`) and inside matched areas; "
+                  "pose sets by AUC@10 (higher is better), homography and fundamental sets by "
+                  "their median pixel error (lower is better).", "", versus, ""]
     for data, rs in by_set.items():
         name = Path(data).name
         lines += [f"## {name} ({rs[0]['kind']}, {rs[0]['n_pairs']} pairs)", "",

@@ -22,7 +22,9 @@ default_conf: Mapping[str, Any] = {
     "max_areas": 2,         # choice: point-match at most this many area pairs (None: all); each crop
                             # costs about one whole-image match (fusion/select.py).  xfeat_star@640,
                             # AUC@10 rgbd / kitti: 2 areas 81.5 / 82.4 at 3.8 / 3.2 s per pair,
-                            # 4 areas 81.0 / 83.3 at 6.1 / 4.5 s (plain 85.3 / 82.2)
+                            # 4 areas 81.0 / 83.3 at 6.1 / 4.5 s (plain 85.3 / 82.2), measured
+                            # before the XFeat* half-pixel fix; after it, kitti@480 AUC@10 82.0 with
+                            # 2 areas, 80.5 with 4
     "select_overlap": 0.5,  # choice: skip a pair whose box overlaps a better pair's box more (the
                             # intersection over the smaller box: nested areas crowd one spot)
     "batch_size": 8,        # choice: crops per matcher.match_batch call (memory bound, not a result)
@@ -42,7 +44,8 @@ default_conf: Mapping[str, Any] = {
                             # "median"/"mean" dropped right areas and one lone kept area's F_i pulled
                             # in wrong global matches; area matches are ~5x denser per axis than
                             # whole-image ones, so in "consensus" they outvote the rest (KITTI
-                            # xfeat_star@640 AUC@10: consensus 74.3, global 83.3, plain 82.2)
+                            # xfeat_star@640 AUC@10: consensus 74.3, global 83.3, plain 82.2, before
+                            # the XFeat* half-pixel fix)
     # --- global match collection (SPEC 6 step 4) ---
     "occupancy": 0.6,       # paper "Match fusion": occupancy ratio 0.6
     "global_factor": 2.0,   # SPEC 6 / reference code: global matches within 2x the mean Sampson distance

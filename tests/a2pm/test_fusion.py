@@ -378,3 +378,78 @@ def test_degenerate_boxes_are_skipped_not_fatal(kitti):
         match_area_pairs(SIFTMatcher(), img0, img1, [((0, 0, 10), (0, 0, 10, 10))])
     with pytest.raises(InputError):
         match_area_pairs(SIFTMatcher(), img0, img1, [42])
+
+
+# ---------------------------------------------------------------- which pairs get matched
+
+class _Scored:
+    def __init__(self, box0, box1, score):
+        self.box0, self.box1, self.score = box0, box1, score
+
+
+def test_selection_takes_best_scores_skips_nested_boxes_and_caps():
+    from a2pm.fusion.select import containment, select_area_pairs
+    pairs = [_Scored((0, 0, 100, 100), (0, 0, 100, 100), 0.5),
+             _Scored((10, 10, 60, 60), (300, 300, 350, 350), 0.9),   # inside pair 0 in image 0
+             _Scored((200, 0, 300, 100), (200, 0, 300, 100), 0.7),
+             _Scored((400, 0, 500, 100), (205, 5, 295, 95), 0.8),    # inside pair 2 in image 1
+             _Scored((0, 300, 100, 400), (0, 300, 100, 400), 0.1)]
+    assert select_area_pairs(pairs, None, 0.5) == [1, 3, 4]          # 1 beats 0, 3 beats 2
+    assert select_area_pairs(pairs, 2, 0.5) == [1, 3]                # the two best
+    assert select_area_pairs(pairs, None, 1.0) == [0, 1, 2, 3, 4]    # nothing is "more than" 1
+    assert select_area_pairs([], 2, 0.5) == [] and select_area_pairs(None, 2, 0.5) == []
+    # plain box pairs have no score: input order decides
+    assert select_area_pairs([(p.box0, p.box1) for p in pairs], 2, 0.5) == [0, 2]
+    c = containment(np.array([p.box0 for p in pairs]))
+    assert c[0, 1] == 1.0 and c[1, 0] == 1.0 and c[0, 2] == 0.0
+
+
+def test_fusion_matches_only_the_selected_pairs(kitti):
+    img0, img1, _ = kitti
+    matcher = CountingSIFT()
+    nested = (tuple(v + 20 for v in KITTI_PAIRS[0][0][:2]) + tuple(v - 20 for v in KITTI_PAIRS[0][0][2:]),
+              KITTI_PAIRS[0][1])
+    pairs = [_Scored(*KITTI_PAIRS[0], 0.9), _Scored(*nested, 0.8), _Scored(*KITTI_PAIRS[1], 0.7)]
+    r = AreaFusion({"max_areas": 4})(matcher, img0, img1, pairs)
+    assert len(matcher.batches[0]) == 2 and len(r.areas) == 2       # the nested pair is skipped
+    assert r.areas[1].box0 == tuple(float(v) for v in KITTI_PAIRS[1][0])
+    r = AreaFusion({"max_areas": 1})(CountingSIFT(), img0, img1, pairs)
+    assert len(r.areas) == 1 and r.areas[0].box0 == tuple(float(v) for v in KITTI_PAIRS[0][0])
+    with pytest.raises(ConfigError):
+        AreaFusion({"max_areas": 0})
+    with pytest.raises(ConfigError):
+        AreaFusion({"select_overlap": 0})
+
+
+# ---------------------------------------------------------------- consistency modes
+
+def test_global_consistency_drops_a_wrong_area_that_outnumbers_the_right_ones(scene):
+    """A wrong area with more matches than all right ones together: judged against the
+    whole-image F it is dropped; pooled with the areas ("consensus") it decides the F."""
+    parts = [scene.area(b, count=150) for b in GOOD_BOXES]
+    parts.append(scene.area((250, 120, 560, 420), True, count=1500))
+    ms, boxes = _split(parts)
+    good, bad = scene.global_matches(n_good=600, n_bad=200)
+    glob = Matches(np.concatenate([good.points0, bad.points0]),
+                   np.concatenate([good.points1, bad.points1]),
+                   np.concatenate([good.confidence, bad.confidence]))
+    r = geometric_area_matching(ms, boxes, (H, W), (H, W), glob)
+    assert r.kept == (0, 1, 2) and r.areas[3].status == "inconsistent"
+    d = sampson_distance(scene.F1, r.matches.points0, r.matches.points1)
+    assert np.mean(d < 2.0) > 0.95
+    pooled = geometric_area_matching(ms, boxes, (H, W), (H, W), glob, conf={"consistency": "consensus"})
+    assert 3 in pooled.kept and not set(pooled.kept) >= {0, 1, 2}
+
+
+def test_one_kept_area_collects_global_matches_by_the_whole_image_geometry(scene):
+    """A single small area: its own F_i extrapolates badly; F_g screens the global matches."""
+    ms, boxes = _split([scene.area((20, 20, 140, 120), count=300)])
+    good, bad = scene.global_matches()
+    glob = Matches(np.concatenate([good.points0, bad.points0]),
+                   np.concatenate([good.points1, bad.points1]),
+                   np.concatenate([good.confidence, bad.confidence]))
+    r = geometric_area_matching(ms, boxes, (H, W), (H, W), glob)
+    assert r.kept == (0,) and r.global_collected
+    added = r.matches.select(slice(len(r.matches) - r.n_global_added, None))
+    assert len(added) >= 0.6 * len(good)
+    assert np.mean(sampson_distance(scene.F1, added.points0, added.points1) < 2.0) > 0.97
