@@ -46,6 +46,9 @@ default_conf: Mapping[str, Any] = {
                             # whole-image ones, so in "consensus" they outvote the rest (KITTI
                             # xfeat_star@640 AUC@10: consensus 74.3, global 83.3, plain 82.2, before
                             # the XFeat* half-pixel fix)
+    "screen_kept": False,   # option: a kept area's inliers must also lie within tau of F_g (or F_c).
+                            # rgbd xfeat_star@480 AUC@10 71.4 -> 74.4 with it (plain 81.9); off by
+                            # default because docs/results.md was measured without it
     # --- global match collection (SPEC 6 step 4) ---
     "occupancy": 0.6,       # paper "Match fusion": occupancy ratio 0.6
     "global_factor": 2.0,   # SPEC 6 / reference code: global matches within 2x the mean Sampson distance

@@ -238,6 +238,10 @@ def geometric_area_matching(area_matches: Sequence[Matches | None], boxes: Seque
     occ0 = occupancy([boxes[i][0] for i in kept], w0, h0)
     occ1 = occupancy([boxes[i][1] for i in kept], w1, h1)
     fused = _concat([fits[i][1] for i in kept])
+    if consensus is not None and conf["screen_kept"]:
+        # a kept area's own F_i inliers may still hold matches the whole-image geometry
+        # rejects (a misplaced box whose wrong matches F_i fits); keep those within tau
+        fused = fused.select(sampson_distance(consensus, fused.points0, fused.points1) <= tau)
 
     # step 4: global match collection when the kept areas cover little of either image
     collected, n_added, extra = False, 0, Matches.empty()

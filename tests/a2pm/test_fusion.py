@@ -12,7 +12,7 @@ from a2pm.errors import ConfigError, InputError
 from a2pm.fusion import (AreaFusion, crop_area, crop_window, dedupe_matches, default_conf,
                          expand_box_to_aspect, geometric_area_matching, match_area_pairs,
                          match_area_pairs_detailed, occupancy, union_area)
-from a2pm.geometry import fundamental_from_pose, sampson_distance
+from a2pm.geometry import estimate_fundamental, fundamental_from_pose, sampson_distance
 from a2pm.image_io import read_image
 from a2pm.point_matchers import Matches, get_matcher
 from a2pm.point_matchers.sift import SIFTMatcher
@@ -453,3 +453,18 @@ def test_one_kept_area_collects_global_matches_by_the_whole_image_geometry(scene
     added = r.matches.select(slice(len(r.matches) - r.n_global_added, None))
     assert len(added) >= 0.6 * len(good)
     assert np.mean(sampson_distance(scene.F1, added.points0, added.points1) < 2.0) > 0.97
+
+
+def test_screen_kept_keeps_only_area_matches_the_whole_image_geometry_accepts(scene):
+    parts = [scene.area(b, noise=0.8) for b in GOOD_BOXES]
+    ms, boxes = _split(parts)
+    good, _ = scene.global_matches(n_good=800, n_bad=0, noise=0.2)
+    conf = {"occupancy": 0.0, "phi": 1.5}   # a tight tau, so that the screen has work to do
+    plain = geometric_area_matching(ms, boxes, (H, W), (H, W), good, conf=conf)
+    screened = geometric_area_matching(ms, boxes, (H, W), (H, W), good,
+                                       conf={**conf, "screen_kept": True})
+    assert plain.kept == screened.kept == (0, 1, 2)
+    F_g = estimate_fundamental(good.points0, good.points1)[0]
+    d = sampson_distance(F_g, screened.matches.points0, screened.matches.points1)
+    assert d.max() <= screened.tau + 1e-9
+    assert 0.5 * len(plain.matches) < len(screened.matches) < len(plain.matches)
