@@ -45,7 +45,7 @@ class MatchResult:
     record per area pair (boxes, match count, kept, mean Sampson distance); empty
     for ``area="none"``.  ``pose``: R, t (X1 = R X0 + t, |t| = 1) and the inlier
     mask when K0 and K1 are given, else None; ``F``: the fundamental matrix when K
-    is missing.  ``fallback_used``: no area pair was kept and the whole-image
+    is missing, ``F_inliers`` its MAGSAC++ inlier mask over ``matches``.  ``fallback_used``: no area pair was kept and the whole-image
     matches were returned.  ``timings``: seconds per stage; ``cache_hits``: per
     cached product.
     """
@@ -54,6 +54,7 @@ class MatchResult:
     areas: tuple = ()
     pose: Pose | None = None
     F: np.ndarray | None = None
+    F_inliers: np.ndarray | None = None
     fallback_used: bool = False
     n_area_pairs: int = 0
     timings: Mapping[str, float] = field(default_factory=dict)
@@ -184,15 +185,16 @@ class Pipeline:
             fused: FusionResult = fusion(pm, image0, image1, pairs, timings=timer.timings)
             matches, records, fallback = fused.matches, fused.areas, fused.fallback_used
         matches = matches.top(max_matches)
-        pose, F = None, None
+        pose, F, F_inliers = None, None, None
         with timer("pose"):
             if K0 is not None:
                 pose = pose_at_size(matches, image0.shape, image1.shape, K0, K1, size)
             else:
-                F = estimate_fundamental(matches.points0, matches.points1)[0]
+                F, F_inliers = estimate_fundamental(matches.points0, matches.points1)
         settings = {"area": area, "matcher": matcher_name, "size": size, "max_matches": max_matches,
                     "matcher_conf": dict(pm.conf)}
         return MatchResult(matches=matches, areas=tuple(records), pose=pose, F=F,
+                           F_inliers=None if F is None else np.asarray(F_inliers, dtype=bool),
                            fallback_used=fallback, n_area_pairs=n_pairs, timings=dict(timer.timings),
                            cache_hits=hits, settings=settings)
 

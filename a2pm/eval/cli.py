@@ -84,6 +84,8 @@ def cmd_results(args) -> int:
     for size in sizes:
         for area in areas:
             check_eval_args(area, size)
+    if args.saved_only and not args.runs_dir:
+        raise ConfigError("--saved-only needs --runs-dir", field="saved_only")
     matchers = args.matchers or available_matchers()
     sets = find_sets(args.data)
     built = [get_matcher(m, device=args.device) for m in matchers]
@@ -93,16 +95,22 @@ def cmd_results(args) -> int:
             if args.runs_dir else None
         if saved is not None and saved.is_file():  # a finished run of an earlier invocation
             return json.loads(saved.read_text())
+        if args.saved_only:
+            skipped.append(f"{s.name} {area}+{m.name}@{size}")
+            return None
         result = evaluate_set(s, m, size=size, area=area, progress=not args.no_progress,
                               pipeline=pipeline)
         if saved is not None:
             write_json_atomic(saved, result)
         return result
 
-    results = [run(s, m, size, area) for s in sets for m in built for size in sizes
-               for area in areas]
-    write_results_page(args.out, results, command=" ".join(["a2pm", *sys.argv[1:]]))
-    print(f"wrote {args.out} ({len(results)} runs)")
+    skipped: list[str] = []
+    results = [r for r in (run(s, m, size, area) for s in sets for m in built for size in sizes
+                           for area in areas) if r is not None]
+    write_results_page(args.out, results, command=" ".join(["a2pm", *sys.argv[1:]]),
+                       not_run=skipped)
+    print(f"wrote {args.out} ({len(results)} runs" + (f", {len(skipped)} not run" if skipped else "")
+          + ")")
     return 0
 
 
@@ -133,6 +141,8 @@ def register(commands, bench) -> None:
     r.add_argument("--runs-dir", metavar="DIR",
                    help="keep each run's JSON here; a run whose JSON is already there is not redone "
                         "(delete the folder to start over)")
+    r.add_argument("--saved-only", action="store_true",
+                   help="with --runs-dir: render only the runs saved there, list the others as not run")
     _cache_args(r)
     r.set_defaults(func=cmd_results)
 

@@ -70,7 +70,7 @@ def _versus_plain_table(results: list[dict]) -> str:
     return format_table(headers, rows, True)
 
 
-def render_results_page(results: list[dict], command: str) -> str:
+def render_results_page(results: list[dict], command: str, not_run: list[str] = ()) -> str:
     by_set: dict[str, list[dict]] = defaultdict(list)
     for r in results:
         by_set[r["data"]].append(r)
@@ -90,6 +90,8 @@ def render_results_page(results: list[dict], command: str) -> str:
         "per-image products (segmentation, DMESA's descriptor maps) are cached first, as in a "
         "service that has seen the images (they cost once per image, not per pair).", "",
     ]
+    if not_run:
+        lines += [f"Not run (no saved result): {', '.join(not_run)}.", ""]
     versus = _versus_plain_table(results)
     if versus:
         lines += ["## Area-to-point matching against plain matching", "",
@@ -108,9 +110,10 @@ def render_results_page(results: list[dict], command: str) -> str:
     return "\n".join(lines)
 
 
-def write_results_page(path: str | Path, results: list[dict], command: str) -> None:
+def write_results_page(path: str | Path, results: list[dict], command: str,
+                       not_run: list[str] = ()) -> None:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(render_results_page(results, command) + "\n")
+    tmp.write_text(render_results_page(results, command, not_run) + "\n")
     os.replace(tmp, path)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 import time
+from dataclasses import replace
 from typing import Any, ClassVar, Mapping
 
 import numpy as np
@@ -73,6 +74,9 @@ class AreaFusion:
             [(r.box0, r.box1) for r in per_area], image0.shape, image1.shape,
             global_matches=global_matches, conf=self.conf,
             windows=[(r.crop0.window, r.crop1.window) if r.valid else None for r in per_area])
+        result = replace(result, areas=tuple(
+            replace(rec, score=None if getattr(pair, "score", None) is None else float(pair.score))
+            for rec, pair in zip(result.areas, area_pairs)))
         # GAM's own time, without the global matching it may have triggered
         timings["fusion"] = (timings.get("fusion", 0.0) + time.perf_counter() - t_fusion
                              - (timings.get("global_matching", 0.0) - g_before))

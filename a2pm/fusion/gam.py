@@ -40,7 +40,8 @@ class AreaRecord:
     ``n_matches``: matches inside the boxes; ``n_inliers``: F_i inliers (0 when no F was fitted);
     ``mean_sampson``: d_i, the inliers' mean Sampson distance under F_i (px), None when not
     fitted; ``consistency``: the area's geometric consistency (px), None when not fitted;
-    ``window0``/``window1``: the crop windows in full-image pixels, when known.
+    ``window0``/``window1``: the crop windows in full-image pixels, when known; ``score``: the
+    area matcher's score of the pair (e.g. DMESA's), when the pair carried one.
     """
 
     box0: Box
@@ -53,6 +54,7 @@ class AreaRecord:
     status: str
     window0: tuple[int, int, int, int] | None = None
     window1: tuple[int, int, int, int] | None = None
+    score: float | None = None
 
     def to_dict(self) -> dict:
         return {k: (list(v) if isinstance(v, tuple) else v) for k, v in self.__dict__.items()}

@@ -154,3 +154,28 @@ def test_every_shared_set_loads(data_dir):
     assert {"kitti00", "rgbd", "stereo_rectified", "homography", "fundamental"} <= set(sets)
     assert sets["rgbd"].has_depth and not sets["kitti00"].has_depth
     assert len(sets["stereo_rectified"].pairs) == 42
+
+
+def test_results_page_with_saved_runs_and_the_comparison(data_dir, tmp_path):
+    """`a2pm results --runs-dir`: each run saved as it finishes, reused on the next
+    invocation; --saved-only renders what is saved and names what is not."""
+    sub = subset(data_dir, "kitti00", ["kitti00_0_1", "kitti00_1_2"], tmp_path / "kitti00")
+    runs, page = tmp_path / "runs", tmp_path / "page.md"
+    args = ["results", "--data", str(sub), "--matchers", "sift", "--area", "none", "dmesa",
+            "--size", "320", "--runs-dir", str(runs), "--cache-dir", str(tmp_path / "cache"),
+            "--no-progress", "--out", str(page)]
+    done = run_cli(*args)
+    assert done.returncode == 0, done.stderr
+    saved = sorted(p.name for p in runs.iterdir())
+    assert saved == ["kitti00__sift__dmesa__320.json", "kitti00__sift__none__320.json"]
+    text = page.read_text()
+    assert "## Area-to-point matching against plain matching" in text
+    assert "| kitti00 | sift | 320 | dmesa | AUC@10 |" in text
+    stamp = (runs / saved[0]).stat().st_mtime_ns
+    again = run_cli(*args[:4], "sift", "xfeat", *args[5:], "--saved-only")
+    assert again.returncode == 0, again.stderr
+    assert (runs / saved[0]).stat().st_mtime_ns == stamp          # reused, not redone
+    assert "Not run (no saved result): kitti00 none+xfeat@320, kitti00 dmesa+xfeat@320" \
+        in page.read_text()
+    bad = run_cli("results", "--data", str(sub), "--saved-only", "--out", str(page))
+    assert bad.returncode == 2 and "--saved-only needs --runs-dir" in bad.stderr

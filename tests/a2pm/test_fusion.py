@@ -413,6 +413,8 @@ def test_fusion_matches_only_the_selected_pairs(kitti):
     r = AreaFusion({"max_areas": 4})(matcher, img0, img1, pairs)
     assert len(matcher.batches[0]) == 2 and len(r.areas) == 2       # the nested pair is skipped
     assert r.areas[1].box0 == tuple(float(v) for v in KITTI_PAIRS[1][0])
+    assert [a.score for a in r.areas] == [0.9, 0.7]                 # the area matcher's scores
+    assert AreaFusion()(SIFTMatcher(), img0, img1, KITTI_PAIRS[:1]).areas[0].score is None
     r = AreaFusion({"max_areas": 1})(CountingSIFT(), img0, img1, pairs)
     assert len(r.areas) == 1 and r.areas[0].box0 == tuple(float(v) for v in KITTI_PAIRS[0][0])
     with pytest.raises(ConfigError):

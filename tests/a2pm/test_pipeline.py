@@ -81,3 +81,30 @@ def test_bad_settings_are_clear_errors(pipeline, rgbd_pair, kwargs, field):
     with pytest.raises((InputError, ConfigError)) as exc:
         pipeline.match(a, b, **kwargs)
     assert exc.value.field == field
+
+
+def test_prepare_fills_the_per_image_caches(tmp_path, rgbd_pair):
+    a, b, _ = rgbd_pair
+    pipeline = Pipeline(cache=Cache(tmp_path / "cache"))
+    assert pipeline.prepare(a, "dmesa") == {"segmentation": False}
+    assert pipeline.prepare(a, "dmesa") == {"segmentation": True}
+    assert pipeline.prepare(a, "none") == {}
+    with pytest.raises(ConfigError):
+        pipeline.prepare(a, "magic")
+    pipeline.prepare(b, "dmesa")
+    before = pipeline.cache.stats()
+    result = pipeline.match(a, b, area="dmesa", matcher="xfeat", size=480)
+    assert result.cache_hits == {"segmentation0": True, "segmentation1": True}
+    after = pipeline.cache.stats()
+    assert after["computes"] == before["computes"]      # descriptor maps were cached too
+
+
+def test_areas_of_unrelated_images_give_a_well_formed_result(pipeline, rgbd_pair, data_dir):
+    """A desk against a street: whatever DMESA pairs up, GAM must not keep nonsense."""
+    a = rgbd_pair[0]
+    row = json.loads((data_dir / "kitti00" / "pairs.jsonl").read_text().splitlines()[0])
+    street = read_image(data_dir / "kitti00" / row["image0"])
+    result = pipeline.match(a, street, area="dmesa", matcher="xfeat", size=480)
+    assert len(result.areas) <= AreaFusion.default_conf["max_areas"]
+    assert sum(r.kept for r in result.areas) == 0 and result.fallback_used
+    assert result.matches.points1[:, 0].max() < street.shape[1] if len(result.matches) else True
