@@ -1,0 +1,104 @@
+"""Typed answers of the service, with numpy arrays.
+
+Coordinates are pixels of the images as sent (EXIF orientation applied), x right,
+y down, the centre of the top-left pixel at (0, 0).  Times are seconds.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Optional
+
+import numpy as np
+
+__all__ = ["ImageRef", "Area", "Pose", "MatchResult"]
+
+
+@dataclass(frozen=True)
+class ImageRef:
+    """An uploaded image: pass it to ``match`` instead of the file."""
+
+    id: str
+    width: int
+    height: int
+    channels: int = 3
+    cache_hits: dict = field(default_factory=dict)
+
+    @classmethod
+    def from_json(cls, d: dict) -> "ImageRef":
+        return cls(d["id"], int(d["width"]), int(d["height"]), int(d.get("channels", 3)),
+                   dict(d.get("cache_hits", {})))
+
+
+@dataclass(frozen=True)
+class Area:
+    """One point-matched area pair: boxes ``[x0, y0, x1, y1]`` in each image's pixels."""
+
+    box0: np.ndarray
+    box1: np.ndarray
+    matches: int
+    inliers: int
+    kept: bool
+    status: str
+    score: Optional[float] = None
+    mean_sampson: Optional[float] = None
+    consistency: Optional[float] = None
+
+
+@dataclass(frozen=True)
+class Pose:
+    """``model`` "essential": ``R`` (3x3), ``t`` (3, unit), X1 = R X0 + t; "fundamental": ``F``.
+    ``inliers``: boolean mask over the matches (None when no model was found)."""
+
+    model: str
+    R: Optional[np.ndarray]
+    t: Optional[np.ndarray]
+    F: Optional[np.ndarray]
+    inliers: Optional[np.ndarray]
+
+    @property
+    def n_inliers(self) -> int:
+        return 0 if self.inliers is None else int(self.inliers.sum())
+
+
+@dataclass(frozen=True)
+class MatchResult:
+    """``points0``/``points1``: N x 2 float64 pixels; ``confidence``: N in [0, 1]."""
+
+    points0: np.ndarray
+    points1: np.ndarray
+    confidence: np.ndarray
+    areas: tuple
+    pose: Pose
+    image0: ImageRef
+    image1: ImageRef
+    fallback_used: bool = False
+    n_area_pairs: int = 0
+    timings: dict = field(default_factory=dict)
+    cache_hits: dict = field(default_factory=dict)
+    settings: dict = field(default_factory=dict)
+    versions: dict = field(default_factory=dict)
+    raw: dict = field(default_factory=dict, repr=False)
+
+    def __len__(self) -> int:
+        return len(self.points0)
+
+    @classmethod
+    def from_json(cls, d: dict) -> "MatchResult":
+        m = d["matches"]
+
+        def pts(x):
+            return np.asarray(x, dtype=np.float64).reshape(-1, 2)
+
+        def mat(x, shape):
+            return None if x is None else np.asarray(x, dtype=np.float64).reshape(shape)
+        p = d["pose"]
+        pose = Pose(p["model"], mat(p.get("R"), (3, 3)), mat(p.get("t"), (3,)), mat(p.get("F"), (3, 3)),
+                    None if p.get("inlier_mask") is None else np.asarray(p["inlier_mask"], dtype=bool))
+        areas = tuple(Area(np.asarray(a["box0"], float), np.asarray(a["box1"], float), int(a["matches"]),
+                           int(a["inliers"]), bool(a["kept"]), a["status"], a.get("score"),
+                           a.get("mean_sampson"), a.get("consistency")) for a in d.get("areas", ()))
+        return cls(pts(m["points0"]), pts(m["points1"]), np.asarray(m["confidence"], dtype=np.float64),
+                   areas, pose, ImageRef.from_json(d["image0"]), ImageRef.from_json(d["image1"]),
+                   bool(d.get("fallback_used")), int(d.get("n_area_pairs", 0)), dict(d.get("timings", {})),
+                   dict(d.get("cache_hits", {})), dict(d.get("settings", {})), dict(d.get("versions", {})), d)

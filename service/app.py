@@ -1,0 +1,140 @@
+"""The FastAPI application: ``create_app(settings)``.
+
+Routes are in :mod:`service.routes`; this module wires the worker pool, the image
+store, the metrics, the body limit and the one error shape
+``{"error": {"code", "message", "field"}}`` for every failure.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from contextlib import asynccontextmanager
+
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+from a2pm import __version__
+from a2pm.errors import A2PMError
+
+from .errors import ServiceError, error_body, from_library
+from .images import ImageStore
+from .limits import BodyLimit
+from .metrics import Metrics
+from .pool import WorkerPool
+from .settings import Settings
+
+__all__ = ["create_app"]
+
+log = logging.getLogger(__name__)
+
+_HTTP_CODES = {400: "invalid_input", 401: "unauthorized", 404: "not_found",
+               405: "method_not_allowed", 413: "payload_too_large", 415: "unsupported_media",
+               422: "invalid_option"}
+
+
+_IMAGE_FIELDS = ("image", "image0", "image1", "image0_id", "image1_id")
+
+
+def _field_of(loc) -> str | None:
+    parts = [str(p) for p in loc if p not in ("body", "query", "path", "header", "form")]
+    return ".".join(parts) or None
+
+
+class _RequestMetrics:
+    """ASGI middleware: requests by route template and status, latency by route."""
+
+    def __init__(self, app, metrics: Metrics):
+        self.app, self.metrics = app, metrics
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+        t0 = time.perf_counter()
+        status = {"code": 500}
+
+        async def sending(message):
+            if message["type"] == "http.response.start":
+                status["code"] = message["status"]
+            await send(message)
+        try:
+            await self.app(scope, receive, sending)
+        finally:
+            route = scope.get("route")
+            path = getattr(route, "path", None) or ("unmatched" if status["code"] == 404
+                                                    else scope.get("path", ""))
+            self.metrics.observe_request(path, status["code"], time.perf_counter() - t0)
+
+
+def create_app(settings: Settings | None = None, start_pool: bool = True) -> FastAPI:
+    """The app; ``start_pool=False`` builds it without workers (OpenAPI generation)."""
+    settings = settings or Settings()
+    pool = WorkerPool(settings)
+    metrics = Metrics(pool)
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI):
+        if start_pool:
+            pool.start()
+        try:
+            yield
+        finally:
+            if start_pool:
+                await pool.shutdown()
+
+    app = FastAPI(
+        title="a2pm",
+        version=__version__,
+        description=("Area-to-point image matching (MESA / DMESA) as a service: POST an image pair, "
+                     "get area boxes, point matches and the relative pose. Coordinates are pixels of "
+                     "the images as sent (EXIF orientation applied), x right, y down, the centre of "
+                     "the top-left pixel at (0, 0). Every error body is "
+                     '{"error": {"code", "message", "field"}}.'),
+        lifespan=lifespan,
+    )
+    app.state.settings = settings
+    app.state.pool = pool
+    app.state.metrics = metrics
+    app.state.images = ImageStore(settings.image_store_bytes)
+
+    @app.exception_handler(ServiceError)
+    async def _service_error(request: Request, exc: ServiceError):
+        return JSONResponse(error_body(exc.code, exc.message, exc.field), status_code=exc.status,
+                            headers=exc.headers)
+
+    @app.exception_handler(A2PMError)
+    async def _library_error(request: Request, exc: A2PMError):
+        err = from_library(exc)
+        return JSONResponse(error_body(err.code, err.message, err.field), status_code=err.status)
+
+    @app.exception_handler(RequestValidationError)
+    async def _validation_error(request: Request, exc: RequestValidationError):
+        errors = exc.errors()
+        first = errors[0] if errors else {"loc": (), "msg": "invalid request"}
+        field = _field_of(first.get("loc", ()))
+        msg = f"{field}: {first.get('msg')}" if field else str(first.get("msg"))
+        if field and field.split(".")[0] in _IMAGE_FIELDS:  # a missing or non-file image
+            return JSONResponse(error_body("invalid_input", msg, field), status_code=400)
+        return JSONResponse(error_body("invalid_option", msg, field), status_code=422)
+
+    @app.exception_handler(StarletteHTTPException)
+    async def _http_error(request: Request, exc: StarletteHTTPException):
+        if isinstance(exc.__cause__, ServiceError):  # e.g. the body limit hit while parsing a form
+            return await _service_error(request, exc.__cause__)
+        code = _HTTP_CODES.get(exc.status_code, "http_error")
+        return JSONResponse(error_body(code, str(exc.detail)), status_code=exc.status_code,
+                            headers=getattr(exc, "headers", None))
+
+    @app.exception_handler(Exception)
+    async def _unexpected(request: Request, exc: Exception):
+        log.exception("unexpected error")
+        return JSONResponse(error_body("internal_error", f"{type(exc).__name__}: {exc}"),
+                            status_code=500)
+
+    from .routes import router
+    app.include_router(router)
+    app.add_middleware(BodyLimit, max_bytes=settings.max_body_bytes)
+    app.add_middleware(_RequestMetrics, metrics=metrics)
+    return app

@@ -1,0 +1,95 @@
+"""``a2pm serve`` and ``a2pm bench service`` (registered through a2pm.cli.COMMAND_MODULES).
+
+Importing this module is cheap: FastAPI, uvicorn and the pool are imported only
+when a command runs.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+
+__all__ = ["register", "cmd_serve"]
+
+
+def _port(text: str) -> int:
+    import argparse
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a port number 0..65535, got {text!r}") from None
+    if not 0 <= value <= 65535:
+        raise argparse.ArgumentTypeError(f"must be a port number 0..65535, got {value}")
+    return value
+
+
+def serve(settings) -> None:
+    """Run the app under uvicorn until SIGINT / SIGTERM (in-flight requests are drained)."""
+    # before cv2 decodes anything: OpenCV's own refusal of huge images (our limit is checked
+    # from the header first; this is the second line of defence)
+    os.environ.setdefault("OPENCV_IO_MAX_IMAGE_PIXELS", str(max(settings.max_pixels, 1)))
+    import uvicorn
+
+    from .app import create_app
+    app = create_app(settings)
+    print(f"a2pm: serving on http://{settings.host}:{settings.port} with {settings.workers} "
+          f"worker(s); cache {settings.resolved_cache_dir()}", file=sys.stderr, flush=True)
+    uvicorn.run(app, host=settings.host, port=settings.port, log_level=settings.log_level,
+                timeout_graceful_shutdown=int(settings.drain_s) or None, access_log=False)
+
+
+def cmd_serve(args) -> int:
+    from pydantic import ValidationError
+
+    from a2pm.errors import ConfigError
+
+    from .settings import Settings
+    overrides = {k: v for k, v in (("host", args.host), ("port", args.port),
+                                   ("workers", args.workers)) if v is not None}
+    try:
+        settings = Settings(**overrides)
+    except ValidationError as exc:
+        e = exc.errors()[0]
+        name = ".".join(str(p) for p in e["loc"])
+        raise ConfigError(f"setting {name} (A2PM_{name.upper()}): {e['msg']}", field=name) from None
+    from a2pm.point_matchers import available_matchers
+    for name in ("matcher", "warmup_matcher"):
+        value = getattr(settings, name)
+        if value is not None and value not in available_matchers():
+            raise ConfigError(f"setting {name} (A2PM_{name.upper()}): unknown matcher {value!r}; "
+                              f"allowed: {', '.join(available_matchers())}", field=name)
+    serve(settings)
+    return 0
+
+
+def cmd_bench_service(args) -> int:
+    from .bench import bench_service, print_report
+    out = bench_service(data=args.data, requests=args.requests, workers=args.workers,
+                        area=args.area, matcher=args.matcher, size=args.size)
+    print_report(out)
+    if args.json:
+        from a2pm.eval.cli import write_json_atomic
+        write_json_atomic(args.json, out)
+    return 0
+
+
+def register(commands, bench) -> None:
+    from a2pm.eval.cli import positive_int
+    p = commands.add_parser("serve", help="run the HTTP service (settings also from A2PM_* variables)")
+    p.add_argument("--host", default=None, help="address to listen on (default 127.0.0.1, A2PM_HOST)")
+    p.add_argument("--port", type=_port, default=None, help="port (default 8000, A2PM_PORT)")
+    p.add_argument("--workers", type=positive_int, default=None,
+                   help="worker processes (default: the number of cores, A2PM_WORKERS)")
+    p.set_defaults(func=cmd_serve)
+
+    b = bench.add_parser("service", help="latency and throughput of the service against the "
+                                         "in-process pipeline")
+    b.add_argument("--data", default=None, help="a set with pairs.jsonl (default: ../shared/data/rgbd)")
+    b.add_argument("--requests", type=positive_int, default=8, help="timed requests per concurrency")
+    b.add_argument("--workers", type=positive_int, default=None,
+                   help="workers of the served app (default: the number of cores)")
+    b.add_argument("--area", default=None, help="default: the service's default (dmesa)")
+    b.add_argument("--matcher", default=None, help="default: the service's default (xfeat_star)")
+    b.add_argument("--size", type=positive_int, default=None, help="default: the service's (640)")
+    b.add_argument("--json", metavar="OUT")
+    b.set_defaults(func=cmd_bench_service)

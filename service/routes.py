@@ -1,0 +1,240 @@
+"""The HTTP routes: ``/v1/match``, ``/v1/images``, ``/v1/info``, ``/livez``, ``/readyz``, ``/metrics``.
+
+Images come as multipart file fields (``image0``, ``image1``; ``image`` for an
+upload) or, in ``/v1/match``, as the id an upload returned (``image0_id``,
+``image1_id``): for each side exactly one of the two.  ``options`` is a JSON object
+in a form field (:class:`service.schemas.MatchOptions`).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import secrets
+import time
+
+import numpy as np
+from fastapi import APIRouter, Depends, File, Form, Request, Security, UploadFile
+from fastapi.responses import JSONResponse, Response
+from fastapi.security import APIKeyHeader
+from pydantic import ValidationError
+from starlette.concurrency import run_in_threadpool
+
+from .errors import InvalidInput, InvalidOption, NotFound, NotReady, Unauthorized, error_body
+from .images import decode_upload
+from .metrics import CONTENT_TYPE_LATEST
+from .schemas import (AREAS, COORDINATES, MATCHERS, ErrorResponse, HealthResponse, ImageResponse,
+                      InfoResponse, MatchOptions, MatchResponse)
+
+__all__ = ["router"]
+
+router = APIRouter()
+_key_header = APIKeyHeader(name="X-API-Key", auto_error=False,
+                           description="needed when the service runs with A2PM_API_KEY")
+
+_ERRORS = {code: {"model": ErrorResponse, "description": what} for code, what in (
+    (400, "bad input: an empty or missing image, a malformed form"),
+    (401, "missing or wrong X-API-Key"),
+    (404, "unknown image id"),
+    (413, "body or image too large"),
+    (415, "the bytes are not an image the decoder reads"),
+    (422, "unknown or malformed option (the field and the allowed values are named)"),
+    (502, "the worker running the request died (it is replaced)"),
+    (503, "overloaded (Retry-After) or not ready"),
+    (504, "deadline exceeded"),
+)}
+
+
+def require_key(request: Request, key: str | None = Security(_key_header)) -> None:
+    expected = request.app.state.settings.api_key
+    if expected and not (key and secrets.compare_digest(key.encode(), expected.encode())):
+        raise Unauthorized("missing or wrong API key: send it in the X-API-Key header",
+                           field="X-API-Key")
+
+
+def _finite(x):
+    if isinstance(x, float):
+        return x if math.isfinite(x) else None
+    if isinstance(x, (list, tuple)):
+        return [_finite(v) for v in x]
+    return x
+
+
+def _parse_options(text: str | None) -> MatchOptions:
+    if text is None or not text.strip():
+        return MatchOptions()
+    try:
+        raw = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise InvalidOption(f"options must be a JSON object: {exc}", field="options") from None
+    if not isinstance(raw, dict):
+        raise InvalidOption(f"options must be a JSON object, got {type(raw).__name__}",
+                            field="options")
+    try:
+        return MatchOptions.model_validate(raw)
+    except ValidationError as exc:
+        e = exc.errors()[0]
+        name = ".".join(str(p) for p in e["loc"])
+        if e["type"] == "extra_forbidden":
+            raise InvalidOption(f"unknown option '{name}'; allowed: "
+                                f"{', '.join(MatchOptions.model_fields)}",
+                                field=f"options.{name}") from None
+        msg = e["msg"].removeprefix("Value error, ")
+        raise InvalidOption(f"options.{name}: {msg}", field=f"options.{name}") from None
+
+
+async def _read(upload: UploadFile, field: str, request: Request) -> np.ndarray:
+    data = await upload.read()
+    return await run_in_threadpool(decode_upload, data, field,
+                                   request.app.state.settings.max_pixels)
+
+
+async def _image(request: Request, upload: UploadFile | None, image_id: str | None,
+                 side: str) -> tuple[np.ndarray, str | None]:
+    if upload is not None and image_id:
+        raise InvalidInput(f"give either {side} or {side}_id, not both", field=side)
+    if upload is not None:
+        return await _read(upload, side, request), None
+    if image_id:
+        image = request.app.state.images.get(image_id)
+        if image is None:
+            raise NotFound(f"{side}_id: no uploaded image has the id {image_id!r} (upload it with "
+                           "POST /v1/images; the store keeps the most recently used ones)",
+                           field=f"{side}_id")
+        return image, image_id
+    raise InvalidInput(f"{side} is missing: send the file as {side}, or the id of an uploaded "
+                       f"image as {side}_id", field=side)
+
+
+def _meta(image: np.ndarray, key: str | None) -> dict:
+    from .images import image_id
+    return {"id": key or image_id(image), "width": int(image.shape[1]), "height": int(image.shape[0]),
+            "channels": 1 if image.ndim == 2 else 3}
+
+
+def _deadline(request: Request, timeout_s: float | None = None) -> float:
+    limit = request.app.state.settings.deadline_s
+    return request.state.t0 + (min(limit, timeout_s) if timeout_s else limit)
+
+
+@router.post("/v1/match", response_model=MatchResponse, responses=_ERRORS,
+             dependencies=[Depends(require_key)], summary="Match an image pair")
+async def match(request: Request,
+                image0: UploadFile | None = File(None, description="image 0 (JPEG, PNG, WebP, TIFF, "
+                                                 "BMP, PNM; gray or colour; EXIF orientation applied)"),
+                image1: UploadFile | None = File(None, description="image 1"),
+                image0_id: str | None = Form(None, description="instead of image0: an id from "
+                                             "POST /v1/images"),
+                image1_id: str | None = Form(None, description="instead of image1: an id"),
+                options: str | None = Form(None, description="a JSON object: "
+                                           + ", ".join(MatchOptions.model_fields)
+                                           + " (schema MatchOptions)")):
+    """Areas, point matches and the relative pose of one image pair; coordinates in """ \
+        """pixels of the images as sent."""
+    request.state.t0 = t0 = time.monotonic()
+    opts = _parse_options(options)
+    settings = request.app.state.settings
+    kwargs = opts.for_worker({"area": settings.area, "matcher": settings.matcher,
+                              "size": settings.size})
+    a, id0 = await _image(request, image0, image0_id, "image0")
+    b, id1 = await _image(request, image1, image1_id, "image1")
+    decode_s = time.monotonic() - t0
+    pool = request.app.state.pool
+    t_submit = time.monotonic()
+    out = await pool.run("match", {"image0": a, "image1": b, "options": kwargs},
+                         _deadline(request, opts.timeout_s))
+    roundtrip = time.monotonic() - t_submit
+    metrics = request.app.state.metrics
+    timings = {k: float(v) for k, v in out["timings"].items()}
+    timings.update(decode=decode_s, queue=max(0.0, roundtrip - timings.get("pipeline", 0.0)))
+    metrics.observe_stages(timings)
+    metrics.observe_cache(out["cache_hits"])
+    pose = out["pose"]
+    mask = pose["inlier_mask"]
+    body = {
+        "image0": _meta(a, id0), "image1": _meta(b, id1),
+        "matches": {"count": int(len(out["points0"])), "points0": out["points0"].tolist(),
+                    "points1": out["points1"].tolist(), "confidence": out["confidence"].tolist()},
+        "areas": [{"box0": _finite(list(map(float, r["box0"]))), "box1": _finite(list(map(float, r["box1"]))),
+                   "score": _finite(r.get("score")), "matches": int(r["n_matches"]), "inliers": int(r["n_inliers"]),
+                   "kept": bool(r["kept"]), "status": r["status"],
+                   "mean_sampson": _finite(r["mean_sampson"]), "consistency": _finite(r["consistency"]),
+                   "window0": r.get("window0") and list(map(float, r["window0"])),
+                   "window1": r.get("window1") and list(map(float, r["window1"]))}
+                  for r in out["areas"]],
+        "n_area_pairs": out["n_area_pairs"], "fallback_used": out["fallback_used"],
+        "pose": {"model": pose["model"],
+                 "R": None if pose["R"] is None else pose["R"].tolist(),
+                 "t": None if pose["t"] is None else pose["t"].tolist(),
+                 "F": None if pose["F"] is None else pose["F"].tolist(),
+                 "n_inliers": int(mask.sum()) if mask is not None else 0,
+                 "inlier_mask": None if mask is None else mask.tolist()},
+        "cache_hits": out["cache_hits"], "settings": {**out["settings"], **{
+            k: v for k, v in (("K0", kwargs["K0"]), ("K1", kwargs["K1"]),
+                              ("fusion_conf", kwargs["fusion_conf"])) if v is not None}},
+        "versions": out["versions"], "worker_pid": out["pid"],
+    }
+    timings["total"] = time.monotonic() - t0
+    body["timings"] = timings
+    return JSONResponse(body)
+
+
+@router.post("/v1/images", response_model=ImageResponse, responses=_ERRORS,
+             dependencies=[Depends(require_key)], summary="Upload an image once, match it by id")
+async def upload(request: Request,
+                 image: UploadFile = File(description="the image file (as for /v1/match)"),
+                 area: str | None = Form(None, description="area method whose per-image products "
+                                         "(segmentation, DMESA descriptor maps) to compute now: "
+                                         f"{' or '.join(AREAS)}; default: the service's")):
+    """Decode, keep and prepare one image; answers its content id."""
+    request.state.t0 = t0 = time.monotonic()
+    settings = request.app.state.settings
+    area = area or settings.area
+    if area not in AREAS:
+        raise InvalidOption(f"area must be one of {', '.join(AREAS)}, got {area!r}", field="area")
+    img = await _read(image, "image", request)
+    key = request.app.state.images.put(img)
+    out = await request.app.state.pool.run("prepare", {"image": img, "area": area},
+                                           _deadline(request))
+    request.app.state.metrics.observe_cache(out["cache_hits"])
+    return JSONResponse({**_meta(img, key), "area": area, "cache_hits": out["cache_hits"],
+                         "seconds": time.monotonic() - t0})
+
+
+@router.get("/v1/info", response_model=InfoResponse, responses={401: _ERRORS[401]},
+            dependencies=[Depends(require_key)], summary="Matchers, area methods, limits, versions")
+async def info(request: Request):
+    s = request.app.state.settings
+    pool = request.app.state.pool
+    import a2pm
+    return {"matchers": list(MATCHERS), "area_methods": list(AREAS),
+            "defaults": {"area": s.area, "matcher": s.matcher, "size": s.size},
+            "limits": {"max_body_bytes": s.max_body_bytes, "max_pixels": s.max_pixels,
+                       "deadline_s": s.deadline_s, "queue_size": s.queue_size,
+                       "workers": s.workers, "image_store_bytes": s.image_store_bytes},
+            "versions": {"a2pm": a2pm.__version__, **pool.versions()},
+            "workers": pool.describe(), "coordinates": COORDINATES, "auth": bool(s.api_key)}
+
+
+@router.get("/livez", response_model=HealthResponse, summary="Liveness: the process answers")
+async def livez():
+    return {"status": "ok"}
+
+
+@router.get("/readyz", response_model=HealthResponse, responses={503: {"model": ErrorResponse}},
+            summary="Readiness: workers up with models loaded and warmed, not draining")
+async def readyz(request: Request):
+    pool = request.app.state.pool
+    body = {"workers": pool.size, "workers_ready": pool.ready_workers, "draining": pool.draining}
+    if pool.ready:
+        return {"status": "ready", **body}
+    why = ("draining" if pool.draining else pool.start_error or
+           f"{pool.ready_workers} of {pool.size} workers ready")
+    return JSONResponse({**error_body(NotReady.code, f"not ready: {why}"), **body}, status_code=503,
+                        headers={"Retry-After": "1"})
+
+
+@router.get("/metrics", summary="Prometheus metrics", response_class=Response,
+            responses={200: {"content": {"text/plain": {}}}})
+async def metrics(request: Request):
+    return Response(request.app.state.metrics.render(), media_type=CONTENT_TYPE_LATEST)

@@ -1,0 +1,194 @@
+"""Request options and response bodies of the API (pydantic), with their conventions.
+
+Coordinates: pixels of the images as sent (after their EXIF orientation is
+applied), x to the right, y down, the centre of the top-left pixel at (0, 0); so
+the image spans [-0.5, W - 0.5] x [-0.5, H - 0.5].  Boxes are [x0, y0, x1, y1] in
+the same pixels.  Times are seconds.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+from a2pm.point_matchers import available_matchers
+
+__all__ = ["MatchOptions", "MatchResponse", "ImageResponse", "InfoResponse", "ErrorResponse",
+           "HealthResponse", "MATCHERS", "AREAS", "COORDINATES"]
+
+MATCHERS = tuple(available_matchers())
+AREAS = ("dmesa", "none")
+MatcherName = Literal[MATCHERS]  # type: ignore[valid-type]
+AreaName = Literal[AREAS]  # type: ignore[valid-type]
+COORDINATES = ("pixels of the image as sent (EXIF orientation applied), x right, y down, "
+               "the centre of the top-left pixel at (0, 0)")
+
+
+def _check_K(value, name: str):
+    if value is None:
+        return None
+    K = np.asarray(value, dtype=np.float64)
+    if K.shape != (3, 3):
+        raise ValueError(f"{name} must be a 3x3 matrix (a list of 3 rows of 3 numbers), "
+                         f"got shape {list(K.shape)}")
+    if not np.isfinite(K).all():
+        raise ValueError(f"{name} holds non-finite values")
+    if K[0, 0] <= 0 or K[1, 1] <= 0 or abs(np.linalg.det(K)) < 1e-12:
+        raise ValueError(f"{name} is singular or has a non-positive focal length")
+    return value
+
+
+class MatchOptions(BaseModel):
+    """The ``options`` form field of ``POST /v1/match``: a JSON object, every key optional."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    area: AreaName | None = Field(None, description="area method: 'dmesa' (A2PM) or 'none' "
+                                                    "(plain whole-image matching); default: the service's")
+    matcher: MatcherName | None = Field(None, description="point matcher; default: the service's")
+    size: int | None = Field(None, ge=32, le=4096, description="point-matcher input size: the longer "
+                                                             "side of a whole image, the side of an area crop (px)")
+    K0: list[list[float]] | None = Field(None, description="3x3 intrinsics of image 0, in its pixels "
+                                                           "as sent; with K1 the answer is R, t (essential)")
+    K1: list[list[float]] | None = Field(None, description="3x3 intrinsics of image 1")
+    max_matches: int | None = Field(None, ge=1, description="keep the most confident N matches")
+    max_areas: int | None = Field(None, ge=1, le=64,
+                                  description="area pairs point-matched (fusion; default 2, SPEC 6)")
+    max_keypoints: int | None = Field(None, ge=16, le=32768,
+                                      description="keypoints per image of the point matcher")
+    consistency: Literal["global", "consensus", "median", "mean"] | None = Field(
+        None, description="GAM consistency of an area pair (see a2pm/fusion/_conf.py)")
+
+    timeout_s: float | None = Field(None, gt=0, le=3600, description="this request's deadline (s, "
+                                    "queue wait included; 504 past it), at most the service's")
+
+    @field_validator("K0")
+    @classmethod
+    def _k0(cls, v):
+        return _check_K(v, "K0")
+
+    @field_validator("K1")
+    @classmethod
+    def _k1(cls, v):
+        return _check_K(v, "K1")
+
+    def for_worker(self, defaults: dict) -> dict:
+        """The keyword settings of :meth:`a2pm.pipeline.Pipeline.match`."""
+        if (self.K0 is None) != (self.K1 is None):
+            from .errors import InvalidOption
+            missing = "K1" if self.K1 is None else "K0"
+            raise InvalidOption(f"options.{missing}: give both K0 and K1, or neither",
+                                field=f"options.{missing}")
+        fusion = {k: v for k, v in (("max_areas", self.max_areas),
+                                    ("consistency", self.consistency)) if v is not None}
+        return {"area": self.area or defaults["area"], "matcher": self.matcher or defaults["matcher"],
+                "size": self.size or defaults["size"], "K0": self.K0, "K1": self.K1,
+                "max_matches": self.max_matches,
+                "matcher_conf": {"max_keypoints": self.max_keypoints} if self.max_keypoints else None,
+                "area_conf": None, "fusion_conf": fusion or None}
+
+
+class ErrorDetail(BaseModel):
+    code: str = Field(description="machine-readable: invalid_input, invalid_option, not_found, "
+                                  "unauthorized, payload_too_large, unsupported_media, overloaded, "
+                                  "not_ready, deadline_exceeded, worker_died, internal_error, ...")
+    message: str = Field(description="what was wrong and what is allowed")
+    field: str | None = Field(None, description="the form field or option it is about")
+
+
+class ErrorResponse(BaseModel):
+    error: ErrorDetail
+
+
+class ImageMeta(BaseModel):
+    id: str = Field(description="content id: blake2b of the decoded pixels (64 hex digits)")
+    width: int
+    height: int
+    channels: int = Field(description="1 (gray) or 3 (RGB)")
+
+
+class MatchesOut(BaseModel):
+    count: int
+    points0: list[list[float]] = Field(description="N x [x, y] in image 0: " + COORDINATES)
+    points1: list[list[float]] = Field(description="N x [x, y] in image 1: " + COORDINATES)
+    confidence: list[float] = Field(description="N values in [0, 1], higher is better")
+
+
+class AreaOut(BaseModel):
+    box0: list[float] = Field(description="[x0, y0, x1, y1] in image 0: " + COORDINATES)
+    box1: list[float] = Field(description="[x0, y0, x1, y1] in image 1")
+    score: float | None = Field(None, description="the area matcher's score of the pair, in [0, 1], "
+                                                  "higher is better (null when unknown)")
+    matches: int = Field(description="point matches inside both boxes")
+    inliers: int = Field(description="inliers of the area pair's own F (0 when none was fitted)")
+    kept: bool = Field(description="GAM kept the area pair's matches")
+    status: str = Field(description="kept, inconsistent, few_matches, no_model, few_inliers, invalid_box")
+    mean_sampson: float | None = Field(None, description="mean Sampson distance of its inliers (px)")
+    consistency: float | None = Field(None, description="geometric consistency (px)")
+    window0: list[float] | None = Field(None, description="crop window in image 0 (px)")
+    window1: list[float] | None = Field(None, description="crop window in image 1 (px)")
+
+
+class PoseOut(BaseModel):
+    model: Literal["essential", "fundamental"] = Field(
+        description="'essential' when K0 and K1 were given (R, t), else 'fundamental' (F)")
+    R: list[list[float]] | None = Field(None, description="3x3 rotation, X1 = R X0 + t (camera 0 "
+                                                          "to camera 1); null when no pose was found")
+    t: list[float] | None = Field(None, description="unit translation, X1 = R X0 + t")
+    F: list[list[float]] | None = Field(None, description="3x3 fundamental matrix, x1^T F x0 = 0 "
+                                                          "in pixels as sent (model 'fundamental')")
+    n_inliers: int = Field(description="matches consistent with the model")
+    inlier_mask: list[bool] | None = Field(None, description="per match, in the order of matches")
+
+
+class MatchResponse(BaseModel):
+    image0: ImageMeta
+    image1: ImageMeta
+    matches: MatchesOut
+    areas: list[AreaOut] = Field(description="area pairs that were point-matched; empty for area 'none'")
+    n_area_pairs: int = Field(description="area pairs the area method found")
+    fallback_used: bool = Field(description="no area pair was kept: the whole-image matches are returned")
+    pose: PoseOut
+    timings: dict[str, float] = Field(description="seconds per stage, plus queue, decode, total")
+    cache_hits: dict[str, bool] = Field(description="per cached product (segmentation0, ...)")
+    settings: dict[str, Any] = Field(description="the settings used")
+    versions: dict[str, Any] = Field(description="code and model versions")
+    worker_pid: int
+
+
+class ImageResponse(ImageMeta):
+    area: str = Field(description="area method whose per-image products were computed")
+    cache_hits: dict[str, bool] = Field(description="which products were cached already")
+    seconds: float
+
+
+class WorkerOut(BaseModel):
+    index: int
+    pid: int | None
+    ready: bool
+    busy: bool
+    jobs: int
+    threads: int
+    warmup_s: float | None = Field(None, description="seconds the warm-up match took")
+    warmup_error: str | None = Field(None, description="why the warm-up match failed, if it did")
+
+
+class InfoResponse(BaseModel):
+    matchers: list[str]
+    area_methods: list[str]
+    defaults: dict[str, Any]
+    limits: dict[str, Any]
+    versions: dict[str, Any]
+    workers: list[WorkerOut]
+    coordinates: str
+    auth: bool = Field(description="whether /v1/* needs the X-API-Key header")
+
+
+class HealthResponse(BaseModel):
+    status: str
+    workers: int = 0
+    workers_ready: int = 0
+    draining: bool = False
+    detail: str | None = None

@@ -1,0 +1,71 @@
+"""Service settings: embedded defaults, overridden by ``A2PM_*`` environment variables.
+
+No configuration file is read and nothing is downloaded: ``a2pm serve`` starts on
+these defaults.  Every default states its reason.  Sizes are in bytes, times in
+seconds, pixel counts in pixels (width x height).
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Literal
+
+from pydantic import Field
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+__all__ = ["Settings", "default_workers"]
+
+
+def default_workers() -> int:
+    """One worker per core: each worker runs one request at a time on its own core(s)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # not Linux
+        return max(1, os.cpu_count() or 1)
+
+
+class Settings(BaseSettings):
+    """Everything ``a2pm serve`` can be told; each field is also ``A2PM_<NAME>``."""
+
+    model_config = SettingsConfigDict(env_prefix="A2PM_", extra="ignore", frozen=True)
+
+    host: str = Field("127.0.0.1", description="choice: loopback unless asked (Docker passes 0.0.0.0)")
+    port: int = Field(8000, ge=0, le=65535, description="choice: the usual uvicorn port")
+    workers: int = Field(default_factory=default_workers, ge=1, le=64,
+                         description="worker processes, each holding its models once (default: cores)")
+    queue_size: int = Field(16, ge=0, le=10_000,
+                            description="choice: requests waiting for a worker beyond the busy ones; "
+                                        "past that 503 with Retry-After at once")
+    deadline_s: float = Field(120.0, gt=0, description="choice: per-request deadline (504), queue wait "
+                                                      "included; a DMESA pair takes a few s on a CPU core")
+    retry_after_s: int = Field(2, ge=1, description="Retry-After sent with 503 (seconds)")
+    max_body_bytes: int = Field(64 * 2 ** 20, ge=1024, description="choice: 64 MiB per request (413)")
+    max_pixels: int = Field(40_000_000, ge=1, description="choice: 40 Mpx per image (413), "
+                                                          "checked before the full decode")
+    api_key: str | None = Field(None, description="when set, /v1/* needs header X-API-Key "
+                                                  "(probes and /metrics stay open)")
+    cache_dir: Path | None = Field(None, description="content-addressed cache; default "
+                                                     "$A2PM_CACHE_DIR or ~/.cache/a2pm")
+    cache_size_bytes: int = Field(2 ** 30, ge=0, description="disk cache bound (diskcache default 1 GiB)")
+    image_store_bytes: int = Field(1024 * 2 ** 20, ge=0,
+                                   description="choice: decoded uploaded images kept in memory "
+                                               "(LRU by bytes; 1 GiB ~ 1000 VGA RGB images)")
+    device: str = Field("auto", description="torch device of the workers: auto, cpu, cuda[:N]")
+    area: Literal["dmesa", "none"] = Field("dmesa", description="default area method (SPEC 5)")
+    matcher: str = Field("xfeat_star", description="default point matcher (Pipeline.default_conf)")
+    size: int = Field(640, ge=32, le=4096, description="default matcher input size (longer side, px)")
+    warmup: bool = Field(True, description="each worker runs one small match before it is ready")
+    warmup_area: Literal["dmesa", "none"] | None = Field(
+        None, description="area method of the warm-up match (default: the default area)")
+    warmup_matcher: str | None = Field(None, description="matcher of the warm-up (default: the default)")
+    drain_s: float = Field(60.0, ge=0, description="choice: on shutdown, wait this long for in-flight work")
+    log_level: str = Field("warning", description="uvicorn log level")
+
+    def resolved_cache_dir(self) -> Path:
+        from a2pm.cache import default_cache_dir
+        return Path(self.cache_dir).expanduser() if self.cache_dir else default_cache_dir()
+
+    def torch_threads(self) -> int:
+        """Threads per worker so that N workers share the cores instead of fighting over them."""
+        return max(1, default_workers() // self.workers)

@@ -1,0 +1,61 @@
+"""A real pair through the client and the service with real models: DMESA + XFeat, pose
+against the ground truth of ../shared/data/rgbd, and the per-image caches reused."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from a2pm.geometry import Pose, pose_error_deg
+from a2pm_client import Client
+from client_helpers import launch
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture(scope="module")
+def row(data_dir):
+    return json.loads((data_dir / "rgbd" / "pairs.jsonl").read_text().splitlines()[0])
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory):
+    s = launch(tmp_path_factory, workers=1, env={
+        "A2PM_AREA": "dmesa", "A2PM_MATCHER": "xfeat", "A2PM_SIZE": "480",
+        "A2PM_WARMUP_AREA": "dmesa", "A2PM_WARMUP_MATCHER": "xfeat"})
+    yield s
+    s.stop()
+
+
+def check_pose(result, row):
+    assert result.pose.model == "essential" and result.pose.R.shape == (3, 3)
+    pose = Pose(result.pose.R, result.pose.t, result.pose.inliers)
+    err_R, err_t = pose_error_deg(pose, np.array(row["T_0to1"]))
+    assert max(err_R, err_t) < 15.0, (err_R, err_t)
+    assert result.pose.n_inliers > 50 and len(result.pose.inliers) == len(result)
+
+
+def test_dmesa_round_trip_pose_against_ground_truth(server, row, data_dir):
+    root = data_dir / "rgbd"
+    with Client(server.url) as c:
+        info = c.info()
+        assert info["versions"].get("segmenter", "").startswith("mobilesam")
+        r = c.match(root / row["image0"], root / row["image1"], K0=row["K0"], K1=row["K1"])
+        assert r.settings["area"] == "dmesa" and r.settings["matcher"] == "xfeat"
+        assert len(r) > 200 and r.areas and r.n_area_pairs >= len(r.areas)
+        w, h = r.image0.width, r.image0.height
+        assert (r.points0 >= -1.0).all() and (r.points0[:, 0] <= w).all() and (r.points0[:, 1] <= h).all()
+        for a in r.areas:
+            assert 0 <= a.box0[0] < a.box0[2] <= w and 0 <= a.box1[1] < a.box1[3] <= r.image1.height
+        assert {"segmentation", "area_matching", "point_matching", "pose", "queue", "total"} <= set(r.timings)
+        check_pose(r, row)
+        # uploads: the per-image products are computed at upload, matches by id hit the cache
+        ref0 = c.upload(root / row["image0"])
+        ref1 = c.upload(root / row["image1"])
+        assert ref0.id == r.image0.id and ref0.cache_hits == {"segmentation": True}
+        again = c.match(ref0, ref1, K0=row["K0"], K1=row["K1"])
+        assert again.cache_hits == {"segmentation0": True, "segmentation1": True}
+        assert np.array_equal(again.points0, r.points0)  # deterministic, same answer
+        check_pose(again, row)

@@ -1,0 +1,134 @@
+"""The worker pool under load: parallel requests, a killed worker, deadlines, draining."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import threading
+import time
+from concurrent.futures import ThreadPoolExecutor
+
+import cv2
+import httpx
+import pytest
+
+from service_helpers import CHEAP, png, start_server, texture
+
+SLOW = json.dumps({"size": 960, "max_keypoints": 8000})  # sift at 960 px: a few tenths of a second
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory):
+    s = start_server(tmp_path_factory, workers=2, env={**CHEAP, "A2PM_QUEUE_SIZE": "2"})
+    yield s
+    s.stop()
+
+
+@pytest.fixture(scope="module")
+def files(synthetic_pair):
+    a, b, _ = synthetic_pair
+    return {"image0": ("a.png", png(a)), "image1": ("b.png", png(b))}
+
+
+@pytest.fixture(scope="module")
+def big_files():
+    a = texture(720, 960, seed=3)
+    b = cv2.warpAffine(a, cv2.getRotationMatrix2D((480, 360), 3.0, 1.0), (960, 720))
+    return {"image0": ("a.png", png(a)), "image1": ("b.png", png(b))}
+
+
+def workers(server) -> list[dict]:
+    return httpx.get(server.url + "/v1/info", timeout=30).json()["workers"]
+
+
+def test_eight_parallel_requests_all_answered(server, big_files):
+    def one(_):
+        return httpx.post(server.url + "/v1/match", files=big_files, data={"options": SLOW},
+                          timeout=120).status_code
+    t0 = time.monotonic()
+    with ThreadPoolExecutor(8) as ex:
+        codes = list(ex.map(one, range(8)))
+    assert all(c in (200, 503) for c in codes), codes
+    assert codes.count(200) >= 2  # both workers served (capacity 2 + queue 2)
+    assert time.monotonic() - t0 < 100
+
+
+def test_overload_answer_has_retry_after(server, big_files):
+    def one(_):
+        return httpx.post(server.url + "/v1/match", files=big_files, data={"options": SLOW}, timeout=120)
+    with ThreadPoolExecutor(8) as ex:
+        answers = list(ex.map(one, range(8)))
+    refused = [r for r in answers if r.status_code == 503]
+    assert refused and all(r.headers.get("Retry-After") for r in refused)
+    assert all(r.json()["error"]["code"] == "overloaded" for r in refused)
+
+
+def test_deadline_is_504(server, big_files):
+    r = httpx.post(server.url + "/v1/match", files=big_files,
+                   data={"options": json.dumps({"size": 960, "max_keypoints": 8000,
+                                                "timeout_s": 0.02})}, timeout=60)
+    assert r.status_code == 504 and r.json()["error"]["code"] == "deadline_exceeded"
+
+
+def test_killed_worker_fails_only_its_request_and_is_replaced(server, files, big_files):
+    # wait until the worker that ran the abandoned (504) job is free again
+    end = time.monotonic() + 60
+    while any(w["busy"] for w in workers(server)) and time.monotonic() < end:
+        time.sleep(0.1)
+    before = {w["pid"] for w in workers(server)}
+    results = {}
+
+    def slow(name):
+        results[name] = httpx.post(server.url + "/v1/match", files=big_files,
+                                   data={"options": SLOW}, timeout=120)
+    victim = threading.Thread(target=slow, args=("victim",))
+    victim.start()
+    end = time.monotonic() + 30
+    busy = []
+    while not busy and time.monotonic() < end:
+        busy = [w["pid"] for w in workers(server) if w["busy"]]
+        time.sleep(0.02)
+    assert busy, "the slow request never reached a worker"
+    other = threading.Thread(target=slow, args=("other",))  # goes to the other worker
+    other.start()
+    os.kill(busy[0], signal.SIGKILL)
+    victim.join(120)
+    other.join(120)
+    assert 500 <= results["victim"].status_code < 600
+    assert results["victim"].json()["error"]["code"] == "worker_died"
+    assert results["other"].status_code == 200, results["other"].text
+    end = time.monotonic() + 120
+    while time.monotonic() < end:
+        now = workers(server)
+        if all(w["ready"] for w in now) and busy[0] not in {w["pid"] for w in now}:
+            break
+        time.sleep(0.2)
+    now = {w["pid"] for w in workers(server)}
+    assert busy[0] not in now and len(now - before) == 1
+    for _ in range(3):
+        assert httpx.post(server.url + "/v1/match", files=files, timeout=60).status_code == 200
+    metrics = httpx.get(server.url + "/metrics", timeout=30).text
+    assert "a2pm_worker_restarts_total 1.0" in metrics
+
+
+def test_shutdown_drains_in_flight_requests(server, big_files):
+    results = {}
+
+    def slow():
+        results["r"] = httpx.post(server.url + "/v1/match", files=big_files,
+                                  data={"options": SLOW}, timeout=120)
+    t = threading.Thread(target=slow)
+    t.start()
+    end = time.monotonic() + 30
+    while not any(w["busy"] for w in workers(server)) and time.monotonic() < end:
+        time.sleep(0.02)
+    pids = [w["pid"] for w in workers(server)]
+    server.proc.send_signal(signal.SIGTERM)
+    t.join(120)
+    assert results["r"].status_code == 200, results["r"].text
+    assert server.proc.wait(60) in (0, -signal.SIGTERM)  # uvicorn re-raises the signal it got
+    time.sleep(0.5)
+    for pid in pids:  # the workers went with it
+        with pytest.raises(ProcessLookupError):
+            os.kill(pid, 0)
