@@ -106,6 +106,18 @@ class Pipeline:
                 self._built[key] = AreaFusion(conf)
         return self._built[key]
 
+    def describe(self) -> list[dict]:
+        """The parts built so far, in build order: ``kind`` (matcher, area, segmenter,
+        fusion), ``name``, ``conf`` (the overrides they were built with) and ``version``
+        where the part has one (the segmenter's weights)."""
+        out = []
+        for (kind, name, conf), part in self._built.items():
+            entry = {"kind": kind, "name": name, "conf": dict(conf)}
+            if getattr(part, "version", None) is not None:
+                entry["version"] = part.version
+            out.append(entry)
+        return out
+
     def segment(self, image: np.ndarray, segmenter: str | None = None,
                 conf: Mapping[str, Any] | None = None):
         """Boxes of one image, cached by content; returns (segmentation, cache hit)."""

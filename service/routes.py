@@ -184,7 +184,7 @@ async def match(request: Request,
 async def upload(request: Request,
                  image: UploadFile = File(description="the image file (as for /v1/match)"),
                  area: str | None = Form(None, description="area method whose per-image products "
-                                         "(segmentation, DMESA descriptor maps) to compute now: "
+                                         "(segmentation, dense descriptor maps) to compute now: "
                                          f"{' or '.join(AREAS)}; default: the service's")):
     """Decode, keep and prepare one image; answers its content id."""
     request.state.t0 = t0 = time.monotonic()

@@ -13,13 +13,14 @@ from typing import Any, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
+from a2pm.area_matchers import available_area_matchers
 from a2pm.point_matchers import available_matchers
 
 __all__ = ["MatchOptions", "MatchResponse", "ImageResponse", "InfoResponse", "ErrorResponse",
            "HealthResponse", "MATCHERS", "AREAS", "COORDINATES"]
 
 MATCHERS = tuple(available_matchers())
-AREAS = ("dmesa", "none")
+AREAS = tuple(available_area_matchers())
 MatcherName = Literal[MATCHERS]  # type: ignore[valid-type]
 AreaName = Literal[AREAS]  # type: ignore[valid-type]
 COORDINATES = ("pixels of the image as sent (EXIF orientation applied), x right, y down, "
@@ -45,7 +46,8 @@ class MatchOptions(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    area: AreaName | None = Field(None, description="area method: 'dmesa' (A2PM) or 'none' "
+    area: AreaName | None = Field(None, description="area method: 'dmesa' (A2PM, dense area matching), "
+                                                    "'mesa' (A2PM, graph-cut area matching) or 'none' "
                                                     "(plain whole-image matching); default: the service's")
     matcher: MatcherName | None = Field(None, description="point matcher; default: the service's")
     size: int | None = Field(None, ge=32, le=4096, description="point-matcher input size: the longer "

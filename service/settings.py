@@ -52,11 +52,11 @@ class Settings(BaseSettings):
                                    description="choice: decoded uploaded images kept in memory "
                                                "(LRU by bytes; 1 GiB ~ 1000 VGA RGB images)")
     device: str = Field("auto", description="torch device of the workers: auto, cpu, cuda[:N]")
-    area: Literal["dmesa", "none"] = Field("dmesa", description="default area method (SPEC 5)")
+    area: Literal["dmesa", "mesa", "none"] = Field("dmesa", description="default area method (SPEC 5)")
     matcher: str = Field("xfeat_star", description="default point matcher (Pipeline.default_conf)")
     size: int = Field(640, ge=32, le=4096, description="default matcher input size (longer side, px)")
     warmup: bool = Field(True, description="each worker runs one small match before it is ready")
-    warmup_area: Literal["dmesa", "none"] | None = Field(
+    warmup_area: Literal["dmesa", "mesa", "none"] | None = Field(
         None, description="area method of the warm-up match (default: the default area)")
     warmup_matcher: str | None = Field(None, description="matcher of the warm-up (default: the default)")
     drain_s: float = Field(60.0, ge=0, description="choice: on shutdown, wait this long for in-flight work")

@@ -1,6 +1,7 @@
 """Area matchers behind one interface; ``get_area_matcher(name)`` builds one by name.
 
-``dmesa``: dense area matching (SPEC 5); ``none``: no areas, whole-image matching only.
+``mesa``: sparse area matching on the area graphs (SPEC 4); ``dmesa``: dense area
+matching (SPEC 5); ``none``: no areas, whole-image matching only.
 """
 
 from __future__ import annotations
@@ -10,12 +11,13 @@ from typing import Any, Mapping
 from ..errors import ConfigError
 from .base import DIRECTIONS, AreaMatch, AreaMatcher
 from .dmesa import DMESA
+from .mesa import MESA
 from .none import NoneAreaMatcher
 
-__all__ = ["AreaMatch", "AreaMatcher", "DIRECTIONS", "DMESA", "NoneAreaMatcher",
+__all__ = ["AreaMatch", "AreaMatcher", "DIRECTIONS", "DMESA", "MESA", "NoneAreaMatcher",
            "AREA_MATCHERS", "available_area_matchers", "get_area_matcher"]
 
-AREA_MATCHERS: dict[str, type[AreaMatcher]] = {cls.name: cls for cls in (DMESA, NoneAreaMatcher)}
+AREA_MATCHERS: dict[str, type[AreaMatcher]] = {cls.name: cls for cls in (DMESA, MESA, NoneAreaMatcher)}
 
 
 def available_area_matchers() -> list[str]:
@@ -27,7 +29,7 @@ def get_area_matcher(name: str, conf: Mapping[str, Any] | None = None, device="a
     """Build the area matcher called ``name`` with ``conf`` overriding its defaults.
 
     ``cache``: an :class:`a2pm.cache.Cache` for per-image intermediate results
-    (DMESA's dense descriptor maps); None keeps nothing between calls.
+    (the dense descriptor maps of DMESA and MESA); None keeps nothing between calls.
     """
     try:
         cls = AREA_MATCHERS[name]

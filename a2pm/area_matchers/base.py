@@ -90,13 +90,14 @@ class AreaMatcher:
         self.cache = cache if cache is not None else Cache.disabled()
 
     def match_areas(self, image0: np.ndarray, image1: np.ndarray, graph0: AreaGraph | None,
-                    graph1: AreaGraph | None, timings: MutableMapping[str, float] | None = None
-                    ) -> list[AreaMatch]:
+                    graph1: AreaGraph | None, timings: MutableMapping[str, float] | None = None,
+                    counts: MutableMapping[str, int] | None = None) -> list[AreaMatch]:
         """Match the areas of ``graph0`` (of ``image0``) with those of ``graph1``.
 
         Each graph must have been built for its image's size.  ``timings``, when
         given, receives the seconds spent per stage (keys documented by each
-        matcher, plus ``"total"``).
+        matcher, plus ``"total"``); ``counts``, when given, the matcher's work counters
+        (MESA: similarity evaluations; others: none).
         """
         image0 = check_image(image0, "image0")
         image1 = check_image(image1, "image1")
@@ -112,17 +113,21 @@ class AreaMatcher:
                                  f"{graph.image_size[1]:g} image, but the image is "
                                  f"{size[0]:g}x{size[1]:g}", field=field)
         stage: dict[str, float] = {}
+        tally: dict[str, int] = {}
         start = time.perf_counter()
         with torch.inference_mode():
-            out = self._match(image0, image1, graph0, graph1, stage)
+            out = self._match(image0, image1, graph0, graph1, stage, tally)
         stage["total"] = time.perf_counter() - start
         if timings is not None:
             timings.update(stage)
+        if counts is not None:
+            counts.update(tally)
         logger.debug("%s: %d area matches in %.3f s", self.name, len(out), stage["total"])
         return out
 
     def _match(self, image0: np.ndarray, image1: np.ndarray, graph0: AreaGraph,
-               graph1: AreaGraph, timings: dict[str, float]) -> list[AreaMatch]:
+               graph1: AreaGraph, timings: dict[str, float], counts: dict[str, int]
+               ) -> list[AreaMatch]:
         raise NotImplementedError
 
     def prepare(self, image: np.ndarray) -> None:

@@ -178,18 +178,6 @@ def square_crops(gray: np.ndarray, boxes: np.ndarray, size: int
     return crops, transforms
 
 
-def _logsumexp_blocks(a: torch.Tensor, b: torch.Tensor, inv_t: float, rows: int):
-    """Row and column log-sum-exp of ``a @ b^T * inv_t`` (batched), ``rows`` rows at a time."""
-    n, na, _ = a.shape
-    row_lse = torch.empty(n, na, dtype=a.dtype, device=a.device)
-    col_lse = torch.full((n, b.shape[1]), -math.inf, dtype=a.dtype, device=a.device)
-    for r0 in range(0, na, rows):
-        s = torch.matmul(a[:, r0:r0 + rows], b.transpose(1, 2)).mul_(inv_t)
-        row_lse[:, r0:r0 + rows] = torch.logsumexp(s, dim=2)
-        col_lse = torch.logaddexp(col_lse, torch.logsumexp(s, dim=1))
-    return row_lse, col_lse
-
-
 def _dual_softmax_block(a: torch.Tensor, b: torch.Tensor, inv_t: float):
     """Whole dual-softmax matrices of a batch at once, with one exponential.
 

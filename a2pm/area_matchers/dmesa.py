@@ -118,7 +118,8 @@ class DMESA(AreaMatcher):
 
     # ------------------------------------------------------------------ flow
     def _match(self, image0: np.ndarray, image1: np.ndarray, graph0: AreaGraph,
-               graph1: AreaGraph, timings: dict[str, float]) -> list[AreaMatch]:
+               graph1: AreaGraph, timings: dict[str, float], counts: dict[str, int]
+               ) -> list[AreaMatch]:
         for key in ("features", "image_matching", "crops", "patch_matching", "em", "areas"):
             timings[key] = 0.0
         level = self.conf["source_level"]

@@ -26,5 +26,6 @@ class NoneAreaMatcher(AreaMatcher):
     needs_graphs = False
 
     def _match(self, image0: np.ndarray, image1: np.ndarray, graph0: AreaGraph | None,
-               graph1: AreaGraph | None, timings: dict[str, float]) -> list[AreaMatch]:
+               graph1: AreaGraph | None, timings: dict[str, float], counts: dict[str, int]
+               ) -> list[AreaMatch]:
         return []

@@ -6,6 +6,11 @@ descriptor maps) are warm and its models loaded: what is timed is the steady
 state of a service that has seen the images before.  "Plain" is the pipeline with
 ``area="none"``: the same output (matches, and F since no K is given), so the
 ratio compares like with like; the bare matcher call is reported beside it.
+
+With ``area="mesa"`` the area matchers are also timed alone, MESA against DMESA
+on the same pairs and graphs in the same run (paper: MESA 4.7x slower; target
+<= 3x), and MESA once more without ABN pruning, to count the similarity
+evaluations that pruning saves.
 """
 
 from __future__ import annotations
@@ -63,6 +68,7 @@ def bench_match(data: str, matcher: str = "xfeat_star", area: str = "dmesa", siz
                 stages[k].append(v)
             area_s.append(r.timings.get("area_matching", 0.0))
     p, f = float(np.mean(plain)), float(np.mean(full))
+    extra = _mesa_against_dmesa(pipeline, images, repeats) if area == "mesa" else {}
     stats = pipeline.cache.stats()
     pipeline.cache.close()
     scratch.cleanup()
@@ -74,7 +80,38 @@ def bench_match(data: str, matcher: str = "xfeat_star", area: str = "dmesa", siz
             "area_pairs_found_per_pair": float(np.mean([n for n, _ in n_areas])),
             "area_pairs_matched_per_pair": float(np.mean([k for _, k in n_areas])),
             "max_areas": fusion_conf.get("max_areas", fusion_defaults["max_areas"]),
-            "cache": stats}
+            "cache": stats, **extra}
+
+
+def _mesa_against_dmesa(pipeline, images, repeats: int) -> dict:
+    """Area matching alone (warm caches, graphs built): MESA, DMESA, MESA without pruning."""
+    runs = {"mesa": ("mesa", None), "dmesa": ("dmesa", None), "unpruned": ("mesa", {"prune": False})}
+    seconds: dict[str, list[float]] = defaultdict(list)
+    counts: dict[str, list[dict]] = defaultdict(list)
+    for _ in range(repeats):
+        for a, b in images:
+            g0, _ = pipeline.graph(a)
+            g1, _ = pipeline.graph(b)
+            for key, (name, conf) in runs.items():
+                am = pipeline._part("area", name, conf)
+                am.prepare(a), am.prepare(b)
+                tally: dict[str, int] = {}
+                t0 = time.perf_counter()
+                am.match_areas(a, b, g0, g1, counts=tally)
+                seconds[key].append(time.perf_counter() - t0)
+                counts[key].append(tally)
+
+    def mean_count(key, field):
+        return float(np.mean([c[field] for c in counts[key]]))
+
+    mesa, dmesa = float(np.mean(seconds["mesa"])), float(np.mean(seconds["dmesa"]))
+    return {"mesa_area_seconds_per_pair": mesa, "dmesa_area_seconds_per_pair": dmesa,
+            "mesa_over_dmesa": mesa / dmesa,
+            "mesa_unpruned_area_seconds_per_pair": float(np.mean(seconds["unpruned"])),
+            "similarity_evaluations": mean_count("mesa", "similarity_evaluations"),
+            "similarity_evaluations_unpruned": mean_count("unpruned", "similarity_evaluations"),
+            "similarity_pruned": mean_count("mesa", "similarity_pruned"),
+            "mesa_areas_per_pair": mean_count("mesa", "matches")}
 
 
 def cmd_bench_match(args) -> int:
@@ -93,6 +130,18 @@ def cmd_bench_match(args) -> int:
           f"(target <= 500), A2PM / plain = {out['ratio']:.2f} (target <= 3), {out['n_pairs']} pairs; "
           f"area pairs found {out['area_pairs_found_per_pair']:.1f}, point-matched "
           f"{out['area_pairs_matched_per_pair']:.1f} per pair (max_areas {out['max_areas']})")
+    if "mesa_over_dmesa" in out:
+        print()
+        print(format_table(["area matching alone (warm)", "ms/pair", "x dmesa"], [
+            ["dmesa", 1000 * out["dmesa_area_seconds_per_pair"], 1.0],
+            ["mesa", 1000 * out["mesa_area_seconds_per_pair"], out["mesa_over_dmesa"]],
+            ["mesa without pruning", 1000 * out["mesa_unpruned_area_seconds_per_pair"],
+             out["mesa_unpruned_area_seconds_per_pair"] / out["dmesa_area_seconds_per_pair"]]]))
+        print(f"\nMESA / DMESA = {out['mesa_over_dmesa']:.2f} (target <= 3; paper 4.7); "
+              f"similarity evaluations per pair {out['similarity_evaluations']:.0f} with pruning, "
+              f"{out['similarity_evaluations_unpruned']:.0f} without "
+              f"({out['similarity_pruned']:.0f} answered by pruning); "
+              f"MESA areas per pair {out['mesa_areas_per_pair']:.1f}")
     if args.json:
         write_json_atomic(args.json, out)
     return 0

@@ -59,15 +59,25 @@ def _versus_plain_table(results: list[dict]) -> str:
         key, label, higher = _HEADLINE[r["kind"]]
         a, b = base["summary"].get(key), r["summary"].get(key)
         delta = None if a is None or b is None else b - a
-        better = None if delta is None else (delta > 0 if higher else delta < 0)
+        if delta is None:
+            verdict = "n/a"
+        elif delta == 0:
+            verdict = "same"
+        else:
+            verdict = "better" if (delta > 0 if higher else delta < 0) else "worse"
         rows.append([Path(r["data"]).name, r["matcher"], r["size"], r["area"], label, a, b, delta,
-                     "better" if better else ("same" if delta == 0 else "worse"),
+                     verdict,
                      r["seconds_per_pair"] / base["seconds_per_pair"]])
     if not rows:
         return ""
     headers = ["set", "matcher", "size", "area", "figure", "plain", "A2PM", "change", "",
                "time x plain"]
-    return format_table(headers, rows, True)
+    tally = []
+    for area in dict.fromkeys(row[3] for row in rows):
+        verdicts = [row[8] for row in rows if row[3] == area]
+        tally.append(f"`{area}`: {verdicts.count('better')} better, {verdicts.count('worse')} "
+                     f"worse, {verdicts.count('same')} the same of {len(verdicts)}")
+    return format_table(headers, rows, True) + "\n\n" + "; ".join(tally) + "."
 
 
 def render_results_page(results: list[dict], command: str, not_run: list[str] = ()) -> str:
@@ -87,7 +97,7 @@ def render_results_page(results: list[dict], command: str, not_run: list[str] = 
         "Homographies (3 px) and fundamental matrices (1 px) with MAGSAC++ in the resized frame, "
         "judged in the original frame. `ms/pair` times the matching of decoded full-size images "
         "(resizing included, models warm, decoding and metrics excluded); for area methods the "
-        "per-image products (segmentation, DMESA's descriptor maps) are cached first, as in a "
+        "per-image products (segmentation, the dense descriptor maps of DMESA and MESA) are cached first, as in a "
         "service that has seen the images (they cost once per image, not per pair).", "",
     ]
     if not_run:

@@ -23,8 +23,8 @@ from .metrics import area_metrics, pair_metrics, summarize
 
 __all__ = ["AREA_METHODS", "evaluate_set", "json_safe"]
 
-#: area methods the evaluation accepts ("mesa" comes with its issue)
-AREA_METHODS = ("none", "dmesa")
+#: area methods the evaluation accepts
+AREA_METHODS = ("none", "dmesa", "mesa")
 
 
 def check_eval_args(area: str, size: int) -> None:

@@ -241,7 +241,7 @@ def test_a_graph_of_another_image_size_is_an_input_error(dmesa, rgbd):
 # ------------------------------------------------------------------ registry and types
 
 def test_registry_builds_by_name_and_lists_the_allowed_names(rgbd):
-    assert set(AREA_MATCHERS) == {"dmesa", "none"}
+    assert set(AREA_MATCHERS) == {"dmesa", "mesa", "none"}
     assert isinstance(get_area_matcher("dmesa", {"em_steps": 1}, device="cpu"), DMESA)
     with pytest.raises(ConfigError) as err:
         get_area_matcher("mesa2")

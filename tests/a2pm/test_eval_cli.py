@@ -161,21 +161,37 @@ def test_results_page_with_saved_runs_and_the_comparison(data_dir, tmp_path):
     invocation; --saved-only renders what is saved and names what is not."""
     sub = subset(data_dir, "kitti00", ["kitti00_0_1", "kitti00_1_2"], tmp_path / "kitti00")
     runs, page = tmp_path / "runs", tmp_path / "page.md"
-    args = ["results", "--data", str(sub), "--matchers", "sift", "--area", "none", "dmesa",
+    args = ["results", "--data", str(sub), "--matchers", "sift", "--area", "none", "dmesa", "mesa",
             "--size", "320", "--runs-dir", str(runs), "--cache-dir", str(tmp_path / "cache"),
             "--no-progress", "--out", str(page)]
     done = run_cli(*args)
     assert done.returncode == 0, done.stderr
     saved = sorted(p.name for p in runs.iterdir())
-    assert saved == ["kitti00__sift__dmesa__320.json", "kitti00__sift__none__320.json"]
+    assert saved == ["kitti00__sift__dmesa__320.json", "kitti00__sift__mesa__320.json",
+                     "kitti00__sift__none__320.json"]
     text = page.read_text()
     assert "## Area-to-point matching against plain matching" in text
     assert "| kitti00 | sift | 320 | dmesa | AUC@10 |" in text
+    assert "| kitti00 | sift | 320 | mesa | AUC@10 |" in text and "`mesa`: " in text
     stamp = (runs / saved[0]).stat().st_mtime_ns
     again = run_cli(*args[:4], "sift", "xfeat", *args[5:], "--saved-only")
     assert again.returncode == 0, again.stderr
     assert (runs / saved[0]).stat().st_mtime_ns == stamp          # reused, not redone
-    assert "Not run (no saved result): kitti00 none+xfeat@320, kitti00 dmesa+xfeat@320" \
-        in page.read_text()
+    assert ("Not run (no saved result): kitti00 none+xfeat@320, kitti00 dmesa+xfeat@320, "
+            "kitti00 mesa+xfeat@320") in page.read_text()
     bad = run_cli("results", "--data", str(sub), "--saved-only", "--out", str(page))
     assert bad.returncode == 2 and "--saved-only needs --runs-dir" in bad.stderr
+
+
+def test_bench_match_mesa_reports_mesa_against_dmesa_and_the_pruning(data_dir, tmp_path):
+    from a2pm.eval.bench_match import bench_match
+    sub = subset(data_dir, "rgbd", ["rgbd_4_5"], tmp_path / "rgbd")
+    out = bench_match(str(sub), matcher="xfeat", area="mesa", size=320)
+    for key in ("mesa_area_seconds_per_pair", "dmesa_area_seconds_per_pair", "mesa_over_dmesa",
+                "similarity_evaluations", "similarity_evaluations_unpruned", "ratio"):
+        assert out[key] > 0, key
+    assert out["mesa_over_dmesa"] == pytest.approx(out["mesa_area_seconds_per_pair"]
+                                                   / out["dmesa_area_seconds_per_pair"])
+    assert out["similarity_evaluations"] < out["similarity_evaluations_unpruned"]
+    assert out["similarity_pruned"] > 0 and out["mesa_areas_per_pair"] >= 1
+    assert json.loads(json.dumps(out))["n_pairs"] == 1

@@ -59,3 +59,16 @@ def test_dmesa_round_trip_pose_against_ground_truth(server, row, data_dir):
         assert again.cache_hits == {"segmentation0": True, "segmentation1": True}
         assert np.array_equal(again.points0, r.points0)  # deterministic, same answer
         check_pose(again, row)
+
+
+def test_mesa_through_the_client(server, row, data_dir):
+    """area="mesa" is an option of the service and the client like dmesa."""
+    root = data_dir / "rgbd"
+    with Client(server.url) as c:
+        assert "mesa" in c.info()["area_methods"]
+        r = c.match(root / row["image0"], root / row["image1"], area="mesa", K0=row["K0"], K1=row["K1"])
+        assert r.settings["area"] == "mesa" and r.n_area_pairs >= 1 and r.areas
+        for a in r.areas:
+            assert 0 <= a.box0[0] < a.box0[2] <= r.image0.width
+        check_pose(r, row)
+        assert "PyMaxflow" in c.info()["versions"]

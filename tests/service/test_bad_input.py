@@ -111,7 +111,7 @@ def test_too_many_pixels_is_413_before_decoding(http, files):
 
 
 @pytest.mark.parametrize("options,field,needle", [
-    ({"area": "magic"}, "options.area", "'dmesa' or 'none'"),
+    ({"area": "magic"}, "options.area", "'dmesa', 'mesa' or 'none'"),
     ({"matcher": "superglue"}, "options.matcher", "'sift'"),
     ({"size": 0}, "options.size", "32"),
     ({"max_matches": -3}, "options.max_matches", "1"),
@@ -182,7 +182,7 @@ def test_unknown_route_has_the_error_shape(http):
 
 def test_info_and_metrics(http):
     info = http.get("/v1/info").json()
-    assert "sift" in info["matchers"] and info["area_methods"] == ["dmesa", "none"]
+    assert "sift" in info["matchers"] and info["area_methods"] == ["dmesa", "mesa", "none"]
     assert info["limits"]["max_pixels"] == 1_000_000 and info["auth"] is True
     assert all(w["pid"] for w in info["workers"])
     text = http.get("/metrics").text
