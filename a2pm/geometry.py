@@ -7,12 +7,15 @@ are ``N x 2`` pixel arrays; a pose (R, t) maps camera-0 coordinates to camera 1,
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
 from .errors import InputError
+
+logger = logging.getLogger(__name__)
 
 __all__ = [
     "Pose", "check_intrinsics", "estimate_pose", "estimate_fundamental", "estimate_homography",
@@ -74,6 +77,22 @@ def scale_intrinsics(K: np.ndarray, scale) -> np.ndarray:
     return S @ np.asarray(K, dtype=np.float64)
 
 
+def _robust(estimate, what: str, fallback: int = cv2.RANSAC):
+    """``estimate(cv2.USAC_MAGSAC)``; where OpenCV's USAC asserts instead of answering (it
+    does on some near-degenerate real match sets, e.g. a planar area of rectified stereo:
+    ``!model.empty()`` in ``setModelParameters``), classic RANSAC with the same settings;
+    ``(None, None)`` if that fails too."""
+    try:
+        return estimate(cv2.USAC_MAGSAC)
+    except cv2.error as exc:
+        logger.warning("MAGSAC++ failed on this %s (%s); falling back to RANSAC", what,
+                       str(exc).strip().splitlines()[-1][:120])
+    try:
+        return estimate(fallback)
+    except cv2.error:
+        return None, None
+
+
 def estimate_pose(points0, points1, K0, K1, threshold_px: float = POSE_THRESHOLD_PX,
                   confidence: float = POSE_CONFIDENCE, max_iters: int = POSE_MAX_ITERS) -> Pose | None:
     """Relative pose from matches: essential matrix with MAGSAC++ then ``recoverPose``.
@@ -89,8 +108,9 @@ def estimate_pose(points0, points1, K0, K1, threshold_px: float = POSE_THRESHOLD
     n0 = (p0 - K0[[0, 1], [2, 2]]) / K0[[0, 1], [0, 1]]
     n1 = (p1 - K1[[0, 1], [2, 2]]) / K1[[0, 1], [0, 1]]
     thr = threshold_px / np.mean([K0[0, 0], K0[1, 1], K1[0, 0], K1[1, 1]])
-    E, mask = cv2.findEssentialMat(n0, n1, np.eye(3), method=cv2.USAC_MAGSAC, prob=confidence,
-                                   threshold=thr, maxIters=max_iters)
+    E, mask = _robust(lambda method: cv2.findEssentialMat(
+        n0, n1, np.eye(3), method=method, prob=confidence, threshold=thr, maxIters=max_iters),
+        "essential matrix")
     if E is None or mask is None:
         return None
     best = None
@@ -110,8 +130,10 @@ def estimate_fundamental(points0, points1, threshold_px: float = 1.0, confidence
     p0, p1 = _points(points0, "points0"), _points(points1, "points1")
     if len(p0) < 8:
         return None, None
-    F, mask = cv2.findFundamentalMat(p0, p1, cv2.USAC_MAGSAC, threshold_px, confidence, max_iters)
-    if F is None or F.shape != (3, 3):
+    F, mask = _robust(lambda method: cv2.findFundamentalMat(p0, p1, method, threshold_px,
+                                                            confidence, max_iters),
+                      "fundamental matrix", fallback=cv2.FM_RANSAC)
+    if F is None or F.shape != (3, 3) or mask is None:
         return None, None
     return F, mask.ravel() > 0
 
@@ -122,9 +144,10 @@ def estimate_homography(points0, points1, threshold_px: float = 3.0, confidence:
     p0, p1 = _points(points0, "points0"), _points(points1, "points1")
     if len(p0) < 4:
         return None, None
-    H, mask = cv2.findHomography(p0, p1, cv2.USAC_MAGSAC, threshold_px, maxIters=max_iters,
-                                 confidence=confidence)
-    if H is None:
+    H, mask = _robust(lambda method: cv2.findHomography(p0, p1, method, threshold_px,
+                                                        maxIters=max_iters, confidence=confidence),
+                      "homography")
+    if H is None or mask is None:
         return None, None
     return H, mask.ravel() > 0
 

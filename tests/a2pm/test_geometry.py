@@ -1,5 +1,6 @@
 import math
 
+import cv2
 import numpy as np
 import pytest
 
@@ -125,3 +126,33 @@ def test_scale_intrinsics_matches_resize_of_pixel_centres():
     u = (K @ X)[:2] / X[2]
     us = (Ks @ X)[:2] / X[2]
     assert np.allclose(us, (u + 0.5) * np.array([0.5, 0.25]) - 0.5)
+
+
+def test_a_usac_assertion_falls_back_to_ransac(monkeypatch):
+    """OpenCV's USAC asserts (``!model.empty()``) on some near-degenerate real match sets
+    (the MESA area of middlebury_ArtL, see test_mesa); that failure cannot be built
+    synthetically, so MAGSAC is made to raise here and the fallback must answer."""
+    import a2pm.geometry as geometry
+
+    real = geometry.cv2.findFundamentalMat
+
+    def magsac_fails(p0, p1, method, *args):
+        if method == cv2.USAC_MAGSAC:
+            raise cv2.error("(-215:Assertion failed) !model.empty() in function 'setModelParameters'")
+        return real(p0, p1, method, *args)
+
+    rng = np.random.default_rng(3)
+    X = np.c_[rng.uniform(-2, 2, (200, 2)), rng.uniform(4, 8, 200)]
+    p0 = X[:, :2] / X[:, 2:] * 500 + 320
+    Y = X + [0.5, 0.1, 0.2]
+    p1 = Y[:, :2] / Y[:, 2:] * 500 + 320
+    monkeypatch.setattr(geometry.cv2, "findFundamentalMat", magsac_fails)
+    F, mask = geometry.estimate_fundamental(p0, p1)
+    assert F is not None and mask.sum() > 180
+    assert np.median(geometry.sampson_distance(F, p0, p1)) < 0.1
+
+    def always_fails(*args, **kwargs):
+        raise cv2.error("no model")
+
+    monkeypatch.setattr(geometry.cv2, "findFundamentalMat", always_fails)
+    assert geometry.estimate_fundamental(p0, p1) == (None, None)

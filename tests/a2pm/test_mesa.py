@@ -260,3 +260,15 @@ def test_bad_mesa_settings_are_clear_errors():
         with pytest.raises(ConfigError) as err:
             get_area_matcher("mesa", conf, device="cpu")
         assert err.value.field == field
+
+
+def test_a_planar_rectified_area_does_not_crash_the_fusion(pipeline, data_dir):
+    """middlebury_ArtL: MESA's area gives XFeat+LighterGlue matches on which OpenCV's
+    MAGSAC++ asserts; the fusion falls back to RANSAC and answers."""
+    stereo = load_set(data_dir / "stereo_rectified")
+    pair = next(p for p in stereo.pairs if p.id == "middlebury_ArtL")
+    result = pipeline.match(read_image(pair.image0), read_image(pair.image1), area="mesa",
+                            matcher="xfeat_lighterglue", size=480)
+    assert result.areas and result.F is not None and len(result.matches) > 100
+    dy = np.abs(result.matches.points1[:, 1] - result.matches.points0[:, 1])
+    assert np.median(dy) < 1.0  # rectified: matches stay on their rows
