@@ -106,6 +106,13 @@ class Pipeline:
                 self._built[key] = AreaFusion(conf)
         return self._built[key]
 
+    def area_matcher(self, name: str, conf: Mapping[str, Any] | None = None):
+        """The area matcher ``name`` with ``conf`` (built once, on this pipeline's cache)."""
+        if name not in available_area_matchers():
+            raise ConfigError(f"unknown area method {name!r}; allowed: "
+                              f"{', '.join(available_area_matchers())}", field="area")
+        return self._part("area", name, conf)
+
     def describe(self) -> list[dict]:
         """The parts built so far, in build order: ``kind`` (matcher, area, segmenter,
         fusion), ``name``, ``conf`` (the overrides they were built with) and ``version``

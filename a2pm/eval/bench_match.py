@@ -32,7 +32,7 @@ __all__ = ["register", "bench_match"]
 
 def bench_match(data: str, matcher: str = "xfeat_star", area: str = "dmesa", size: int = 640,
                 limit: int | None = None, device="auto", repeats: int = 1,
-                max_areas: int | None = None) -> dict:
+                max_areas: int | None = None, mesa_similarity: str | None = None) -> dict:
     from ..fusion import default_conf as fusion_defaults
     from ..pipeline import Pipeline, match_whole
 
@@ -43,9 +43,12 @@ def bench_match(data: str, matcher: str = "xfeat_star", area: str = "dmesa", siz
     scratch = tempfile.TemporaryDirectory(prefix="a2pm-bench-")
     pipeline = Pipeline(device=device, cache=Cache(scratch.name))
     fusion_conf = {} if max_areas is None else {"max_areas": max_areas}
+    mesa_conf = {} if mesa_similarity is None else {"similarity": mesa_similarity}
+    area_conf = mesa_conf if area == "mesa" else None
 
     def a2pm(a, b):
-        return pipeline.match(a, b, area=area, matcher=matcher, size=size, fusion_conf=fusion_conf)
+        return pipeline.match(a, b, area=area, matcher=matcher, size=size, fusion_conf=fusion_conf,
+                              area_conf=area_conf)
 
     for a, b in images:  # warm: models, caches
         match_whole(pm, a, b, size)
@@ -68,7 +71,7 @@ def bench_match(data: str, matcher: str = "xfeat_star", area: str = "dmesa", siz
                 stages[k].append(v)
             area_s.append(r.timings.get("area_matching", 0.0))
     p, f = float(np.mean(plain)), float(np.mean(full))
-    extra = _mesa_against_dmesa(pipeline, images, repeats) if area == "mesa" else {}
+    extra = _mesa_against_dmesa(pipeline, images, repeats, mesa_conf) if area == "mesa" else {}
     stats = pipeline.cache.stats()
     pipeline.cache.close()
     scratch.cleanup()
@@ -83,9 +86,10 @@ def bench_match(data: str, matcher: str = "xfeat_star", area: str = "dmesa", siz
             "cache": stats, **extra}
 
 
-def _mesa_against_dmesa(pipeline, images, repeats: int) -> dict:
+def _mesa_against_dmesa(pipeline, images, repeats: int, mesa_conf: dict) -> dict:
     """Area matching alone (warm caches, graphs built): MESA, DMESA, MESA without pruning."""
-    runs = {"mesa": ("mesa", None), "dmesa": ("dmesa", None), "unpruned": ("mesa", {"prune": False})}
+    runs = {"mesa": ("mesa", mesa_conf or None), "dmesa": ("dmesa", None),
+            "unpruned": ("mesa", {**mesa_conf, "prune": False})}
     seconds: dict[str, list[float]] = defaultdict(list)
     counts: dict[str, list[dict]] = defaultdict(list)
     for _ in range(repeats):
@@ -93,7 +97,7 @@ def _mesa_against_dmesa(pipeline, images, repeats: int) -> dict:
             g0, _ = pipeline.graph(a)
             g1, _ = pipeline.graph(b)
             for key, (name, conf) in runs.items():
-                am = pipeline._part("area", name, conf)
+                am = pipeline.area_matcher(name, conf)
                 am.prepare(a), am.prepare(b)
                 tally: dict[str, int] = {}
                 t0 = time.perf_counter()
@@ -111,13 +115,14 @@ def _mesa_against_dmesa(pipeline, images, repeats: int) -> dict:
             "similarity_evaluations": mean_count("mesa", "similarity_evaluations"),
             "similarity_evaluations_unpruned": mean_count("unpruned", "similarity_evaluations"),
             "similarity_pruned": mean_count("mesa", "similarity_pruned"),
-            "mesa_areas_per_pair": mean_count("mesa", "matches")}
+            "mesa_areas_per_pair": mean_count("mesa", "matches"),
+            "mesa_similarity": pipeline.area_matcher("mesa", mesa_conf or None).conf["similarity"]}
 
 
 def cmd_bench_match(args) -> int:
     from .cli import write_json_atomic
     out = bench_match(args.data, args.matcher, args.area, args.size, args.limit, args.device,
-                      max_areas=args.max_areas)
+                      max_areas=args.max_areas, mesa_similarity=args.mesa_similarity)
     rows = [["matcher call " + out["matcher"], 1000 * out["matcher_seconds_per_pair"],
              out["matcher_seconds_per_pair"] / out["plain_seconds_per_pair"]],
             ["plain " + out["matcher"] + " (pipeline, area none)", 1000 * out["plain_seconds_per_pair"], 1.0],
@@ -149,6 +154,7 @@ def cmd_bench_match(args) -> int:
 
 def register(commands, bench) -> None:
     from .cli import positive_int
+    from ..area_matchers.mesa import SIMILARITIES
     from .runner import AREA_METHODS
     p = bench.add_parser("match", help="time plain matching against the A2PM pipeline (warm)")
     p.add_argument("--data", required=True)
@@ -159,5 +165,7 @@ def register(commands, bench) -> None:
     p.add_argument("--device", default="auto")
     p.add_argument("--max-areas", type=positive_int, default=None,
                    help="area pairs point-matched per image pair (default: the fusion's, 2)")
+    p.add_argument("--mesa-similarity", choices=SIMILARITIES, default=None,
+                   help="with --area mesa: MESA's area similarity (default: image)")
     p.add_argument("--json", metavar="OUT")
     p.set_defaults(func=cmd_bench_match)

@@ -50,10 +50,11 @@ _HEADLINE = {"pose": ("auc10", "AUC@10", True), "rectified": ("auc10", "AUC@10",
 
 def _versus_plain_table(results: list[dict]) -> str:
     """Each area method against plain matching with the same matcher and size, every set."""
-    plain = {(r["data"], r["matcher"], r["size"]): r for r in results if r["area"] == "none"}
+    plain = {(Path(r["data"]).name, r["matcher"], r["size"]): r for r in results
+             if r["area"] == "none"}
     rows = []
     for r in results:
-        base = plain.get((r["data"], r["matcher"], r["size"]))
+        base = plain.get((Path(r["data"]).name, r["matcher"], r["size"]))
         if r["area"] == "none" or base is None:
             continue
         key, label, higher = _HEADLINE[r["kind"]]
@@ -83,7 +84,7 @@ def _versus_plain_table(results: list[dict]) -> str:
 def render_results_page(results: list[dict], command: str, not_run: list[str] = ()) -> str:
     by_set: dict[str, list[dict]] = defaultdict(list)
     for r in results:
-        by_set[r["data"]].append(r)
+        by_set[Path(r["data"]).name].append(r)
     today = datetime.date.today().isoformat()
     lines = [
         "# Results", "",
@@ -97,8 +98,8 @@ def render_results_page(results: list[dict], command: str, not_run: list[str] = 
         "Homographies (3 px) and fundamental matrices (1 px) with MAGSAC++ in the resized frame, "
         "judged in the original frame. `ms/pair` times the matching of decoded full-size images "
         "(resizing included, models warm, decoding and metrics excluded); for area methods the "
-        "per-image products (segmentation, the dense descriptor maps of DMESA and MESA) are cached first, as in a "
-        "service that has seen the images (they cost once per image, not per pair).", "",
+        "per-image products (segmentation, the dense descriptor maps of DMESA and MESA) are "
+        "cached first, as in a service that has seen the images (they cost once per image, not per pair).", "",
     ]
     if not_run:
         lines += [f"Not run (no saved result): {', '.join(not_run)}.", ""]
