@@ -171,6 +171,7 @@ async def match(request: Request,
                  "inlier_mask": None if mask is None else mask.tolist()},
         "cache_hits": out["cache_hits"], "settings": {**out["settings"], **{
             k: v for k, v in (("K0", kwargs["K0"]), ("K1", kwargs["K1"]),
+                              ("area_conf", kwargs["area_conf"]),
                               ("fusion_conf", kwargs["fusion_conf"])) if v is not None}},
         "versions": out["versions"], "worker_pid": out["pid"],
     }

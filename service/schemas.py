@@ -62,6 +62,9 @@ class MatchOptions(BaseModel):
                                       description="keypoints per image of the point matcher")
     consistency: Literal["global", "consensus", "median", "mean"] | None = Field(
         None, description="GAM consistency of an area pair (see a2pm/fusion/_conf.py)")
+    mesa_max_energy: float | None = Field(
+        None, ge=0, le=1, description="area 'mesa' only: T_Emax, the highest global energy of an "
+        "area match (paper: 0.35 indoor, the default; 0.30 outdoor; 0.25 driving)")
 
     timeout_s: float | None = Field(None, gt=0, le=3600, description="this request's deadline (s, "
                                     "queue wait included; 504 past it), at most the service's")
@@ -85,11 +88,19 @@ class MatchOptions(BaseModel):
                                 field=f"options.{missing}")
         fusion = {k: v for k, v in (("max_areas", self.max_areas),
                                     ("consistency", self.consistency)) if v is not None}
-        return {"area": self.area or defaults["area"], "matcher": self.matcher or defaults["matcher"],
+        area = self.area or defaults["area"]
+        area_conf = None
+        if self.mesa_max_energy is not None:
+            if area != "mesa":
+                from .errors import InvalidOption
+                raise InvalidOption(f"options.mesa_max_energy applies to area 'mesa' only, but "
+                                    f"area is {area!r}", field="options.mesa_max_energy")
+            area_conf = {"max_energy": self.mesa_max_energy}
+        return {"area": area, "matcher": self.matcher or defaults["matcher"],
                 "size": self.size or defaults["size"], "K0": self.K0, "K1": self.K1,
                 "max_matches": self.max_matches,
                 "matcher_conf": {"max_keypoints": self.max_keypoints} if self.max_keypoints else None,
-                "area_conf": None, "fusion_conf": fusion or None}
+                "area_conf": area_conf, "fusion_conf": fusion or None}
 
 
 class ErrorDetail(BaseModel):

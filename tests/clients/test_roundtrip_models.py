@@ -72,3 +72,7 @@ def test_mesa_through_the_client(server, row, data_dir):
             assert 0 <= a.box0[0] < a.box0[2] <= r.image0.width
         check_pose(r, row)
         assert "PyMaxflow" in c.info()["versions"]
+        # T_Emax = 0: no area match is good enough, the whole-image matches are the answer
+        strict = c.match(root / row["image0"], root / row["image1"], area="mesa", mesa_max_energy=0.0)
+        assert strict.n_area_pairs == 0 and strict.fallback_used and len(strict) > 200
+        assert strict.settings["area_conf"] == {"max_energy": 0.0}

@@ -119,6 +119,8 @@ def test_too_many_pixels_is_413_before_decoding(http, files):
     ({"K0": [[1, 0], [0, 1]], "K1": np.eye(3).tolist()}, "options.K0", "3x3"),
     ({"K0": np.eye(3).tolist(), "K1": np.zeros((3, 3)).tolist()}, "options.K1", "singular"),
     ({"K0": np.eye(3).tolist()}, "options.K1", "both"),
+    ({"area": "dmesa", "mesa_max_energy": 0.3}, "options.mesa_max_energy", "'mesa' only"),
+    ({"area": "mesa", "mesa_max_energy": 1.5}, "options.mesa_max_energy", "1"),
 ])
 def test_bad_options_are_422_naming_field_and_allowed(http, files, options, field, needle):
     err = error_of(http.post("/v1/match", files=files, data={"options": json.dumps(options)}), 422, field)
