@@ -200,14 +200,18 @@ class MESA(AreaMatcher):
         return AreaMatch(box, src_box, score, "1to0")
 
     def _deduplicate(self, found: list[AreaMatch]) -> list[AreaMatch]:
-        kept: list[AreaMatch] = []
-        limit = self.conf["dedup_iou"]
-        for m in sorted(found, key=lambda m: -m.score):
-            if not any(box_iou(np.array([m.box0]), np.array([k.box0]))[0, 0] > limit
-                       and box_iou(np.array([m.box1]), np.array([k.box1]))[0, 0] > limit
-                       for k in kept):
-                kept.append(m)
-        return kept
+        """Best score first; drop a pair whose two boxes both overlap a kept pair's at IoU > limit."""
+        if not found:
+            return []
+        found = sorted(found, key=lambda m: -m.score)
+        iou0 = box_iou(np.array([m.box0 for m in found]), np.array([m.box0 for m in found]))
+        iou1 = box_iou(np.array([m.box1 for m in found]), np.array([m.box1 for m in found]))
+        same = (iou0 > self.conf["dedup_iou"]) & (iou1 > self.conf["dedup_iou"])
+        kept: list[int] = []
+        for i in range(len(found)):
+            if not same[i, kept].any():
+                kept.append(i)
+        return [found[i] for i in kept]
 
     # ------------------------------------------------------------ similarity
     def _evaluator(self, image0: np.ndarray, image1: np.ndarray, graph0: AreaGraph,
