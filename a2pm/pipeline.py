@@ -97,7 +97,7 @@ class Pipeline:
         key = (kind, name, tuple(sorted((conf or {}).items())))
         if key not in self._built:
             if kind == "matcher":
-                self._built[key] = get_matcher(name, conf, device=self.device)
+                self._built[key] = get_matcher(name, conf, device=self.device, cache=self.cache)
             elif kind == "area":
                 self._built[key] = get_area_matcher(name, conf, device=self.device, cache=self.cache)
             elif kind == "segmenter":
@@ -134,18 +134,22 @@ class Pipeline:
     def prepare(self, image: np.ndarray, area: str | None = None,
                 area_conf: Mapping[str, Any] | None = None, segmenter: str | None = None,
                 segmenter_conf: Mapping[str, Any] | None = None) -> dict[str, bool]:
-        """Compute (or find) everything cached per image for ``area``: its segmentation and
-        the area matcher's per-image products.  Returns which were already cached."""
+        """Compute (or find) everything cached per image for ``area``: its segmentation, the
+        area matcher's per-image products and, for a sparse default matcher, its features at
+        the default size.  Returns which were already cached."""
         area = self.conf["area"] if area is None else area
         if area not in available_area_matchers():
             raise ConfigError(f"unknown area method {area!r}; allowed: "
                               f"{', '.join(available_area_matchers())}", field="area")
         image = check_image(image, "image")
+        # the point matcher's per-image features (sparse matchers), at the default size
+        hits = self._part("matcher", self.conf["matcher"], None).prepare(
+            resize_longer(image, self.conf["size"])[0])
         if area == "none":
-            return {}
+            return hits
         _, hit = self.segment(image, segmenter, segmenter_conf)
         self._part("area", area, area_conf).prepare(image)
-        return {"segmentation": hit}
+        return {**hits, "segmentation": hit}
 
     def graph(self, image: np.ndarray, segmenter=None, conf=None, timer: _Timer | None = None):
         timer = timer or _Timer()

@@ -23,11 +23,13 @@ def available_matchers() -> list[str]:
     return list(MATCHERS)
 
 
-def get_matcher(name: str, conf: Mapping[str, Any] | None = None, device="auto") -> PointMatcher:
-    """Build the matcher called ``name`` with ``conf`` overriding its defaults."""
+def get_matcher(name: str, conf: Mapping[str, Any] | None = None, device="auto",
+                cache=None) -> PointMatcher:
+    """Build the matcher called ``name`` with ``conf`` overriding its defaults; with a
+    ``cache`` (:class:`a2pm.cache.Cache`) a sparse matcher keeps per-image features in it."""
     try:
         cls = MATCHERS[name]
     except KeyError:
         raise ConfigError(f"unknown matcher '{name}'; allowed: {', '.join(MATCHERS)}",
                           field="matcher") from None
-    return cls(conf, device=device)
+    return cls(conf, device=device, cache=cache)

@@ -8,11 +8,12 @@ from typing import Any, ClassVar, Mapping, Sequence
 import numpy as np
 import torch
 
+from ..cache import NullCache, content_key
 from ..config import merge_conf
 from ..device import resolve_device
 from ..image_io import check_image
 
-__all__ = ["Matches", "PointMatcher"]
+__all__ = ["Matches", "PointMatcher", "feature_tensor", "image_to_tensor"]
 
 
 @dataclass(frozen=True)
@@ -75,26 +76,82 @@ class Matches:
 class PointMatcher:
     """Base class of the point-matcher adapters.
 
-    Subclasses set ``name``, ``default_conf`` and implement ``_match``.  The
-    configuration is merged once at construction and never mutated.  Models
-    are loaded through :mod:`a2pm.point_matchers._models`, once per process.
+    Subclasses set ``name``, ``default_conf`` and implement ``_match``, or, for a
+    sparse matcher whose keypoints and descriptors are a per-image product,
+    ``extract`` (one image -> a dict of numpy arrays) and ``match_features`` (two
+    such dicts -> matches).  The configuration is merged once at construction and
+    never mutated.  Models are loaded through :mod:`a2pm.point_matchers._models`,
+    once per process.
+
+    ``cache``: an :class:`a2pm.cache.Cache`; a sparse matcher then keeps each
+    image's features in it by content (key: the image's pixels, the matcher's name
+    and conf, ``features_version``), so N pairs over M images cost M extractions
+    and N ``match_features`` calls.  ``feature_stats`` counts extractions and hits.
     """
 
     name: ClassVar[str] = ""
     default_conf: ClassVar[Mapping[str, Any]] = {}
     #: whether ``match_batch`` runs a batch through the network at once
     batched: ClassVar[bool] = False
+    #: bump when ``extract``'s output changes, so cached features of older code are not reused
+    features_version: ClassVar[str] = "1"
 
-    def __init__(self, conf: Mapping[str, Any] | None = None, device: str | torch.device = "auto"):
+    def __init__(self, conf: Mapping[str, Any] | None = None, device: str | torch.device = "auto",
+                 cache=None):
         self.conf = merge_conf(self.default_conf, conf, owner=f"matcher '{self.name}'")
         self.device = resolve_device(device)
+        self.cache = cache if cache is not None else NullCache()
+        self.feature_stats = {"extractions": 0, "hits": 0}
+
+    @property
+    def per_image_features(self) -> bool:
+        """Whether this matcher splits into ``extract`` per image and ``match_features`` per pair."""
+        return type(self).extract is not PointMatcher.extract
 
     def match(self, image0: np.ndarray, image1: np.ndarray) -> Matches:
         """Match two uint8 images (HxW gray or HxWx3 RGB)."""
         image0 = check_image(image0, "image0")
         image1 = check_image(image1, "image1")
         with torch.inference_mode():
-            return self._match(image0, image1).inside(image0.shape, image1.shape)
+            if self.per_image_features:
+                m = self.match_features(self.features(image0), self.features(image1))
+            else:
+                m = self._match(image0, image1)
+            return m.inside(image0.shape, image1.shape)
+
+    def features(self, image: np.ndarray) -> dict:
+        """``extract(image)``, from the cache when it holds this image's features."""
+        image = check_image(image, "image")
+        if not self.cache.enabled:
+            self.feature_stats["extractions"] += 1
+            with torch.inference_mode():
+                return self.extract(image)
+        key = content_key(image, f"features/{self.name}", dict(self.conf), self.features_version)
+
+        def compute():
+            with torch.inference_mode():
+                return self.extract(image)
+        value, hit = self.cache.get_or_compute(key, compute)
+        self.feature_stats["hits" if hit else "extractions"] += 1
+        return value
+
+    def prepare(self, image: np.ndarray) -> dict[str, bool]:
+        """Put ``image``'s features into the cache now; ``{"features": hit}`` (``{}`` for a
+        matcher without per-image features or without a cache)."""
+        if not (self.per_image_features and self.cache.enabled):
+            return {}
+        before = self.feature_stats["hits"]
+        self.features(image)
+        return {"features": self.feature_stats["hits"] > before}
+
+    def extract(self, image: np.ndarray) -> dict:
+        """Keypoints (``keypoints``: N x 2 float32 pixels) and descriptors of one image."""
+        raise NotImplementedError
+
+    def match_features(self, feats0: Mapping[str, np.ndarray],
+                       feats1: Mapping[str, np.ndarray]) -> Matches:
+        """Matches between two images' ``extract`` outputs."""
+        raise NotImplementedError
 
     def match_batch(self, pairs: Sequence[tuple[np.ndarray, np.ndarray]]) -> list[Matches]:
         """Match several pairs; adapters that accept batches override this."""
@@ -108,6 +165,12 @@ class PointMatcher:
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}({dict(self.conf)})"
+
+
+def feature_tensor(feats: Mapping[str, np.ndarray], key: str, device) -> torch.Tensor:
+    """One array of an ``extract`` output as a tensor on ``device`` (a copy: cached arrays
+    are read-only)."""
+    return torch.tensor(np.asarray(feats[key]), device=device)
 
 
 def image_to_tensor(image: np.ndarray, device: torch.device, gray: bool = False) -> torch.Tensor:

@@ -19,15 +19,16 @@ class SIFTMatcher(PointMatcher):
         "mutual": True,         # issue "Foundation": mutual check
     }
 
-    def _detect(self, image: np.ndarray):
+    def extract(self, image: np.ndarray) -> dict:
         sift = cv2.SIFT_create(nfeatures=self.conf["max_keypoints"])
         kps, desc = sift.detectAndCompute(to_gray(image), None)
-        pts = np.array([k.pt for k in kps], dtype=np.float64).reshape(-1, 2)
-        return pts, (desc if desc is not None else np.zeros((0, 128), np.float32))
+        pts = np.array([k.pt for k in kps], dtype=np.float32).reshape(-1, 2)
+        return {"keypoints": pts,
+                "descriptors": desc if desc is not None else np.zeros((0, 128), np.float32)}
 
-    def _match(self, image0, image1) -> Matches:
-        pts0, d0 = self._detect(image0)
-        pts1, d1 = self._detect(image1)
+    def match_features(self, feats0, feats1) -> Matches:
+        pts0, d0 = np.asarray(feats0["keypoints"], np.float64), feats0["descriptors"]
+        pts1, d1 = np.asarray(feats1["keypoints"], np.float64), feats1["descriptors"]
         if len(pts0) < 2 or len(pts1) < 2:
             return Matches.empty()
         bf = cv2.BFMatcher(cv2.NORM_L2)

@@ -96,7 +96,10 @@ def test_prepare_fills_the_per_image_caches(tmp_path, rgbd_pair):
     result = pipeline.match(a, b, area="dmesa", matcher="xfeat", size=480)
     assert result.cache_hits == {"segmentation0": True, "segmentation1": True}
     after = pipeline.cache.stats()
-    assert after["computes"] == before["computes"]      # descriptor maps were cached too
+    # descriptor maps were cached too: what was computed is XFeat's point features (the
+    # whole images' and the crops', stored by content as the sparse matchers' products)
+    extracted = pipeline._part("matcher", "xfeat", None).feature_stats["extractions"]
+    assert after["computes"] == before["computes"] + extracted
 
 
 def test_areas_of_unrelated_images_give_a_well_formed_result(pipeline, rgbd_pair, data_dir):

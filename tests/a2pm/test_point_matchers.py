@@ -64,8 +64,8 @@ def test_deterministic_and_keypoint_budget(kitti_pair, name):
 def test_aliked_reaches_the_requested_keypoint_count(kitti_pair):
     a, *_ = kitti_pair
     for n in (512, 2048):
-        feats = get_matcher("aliked_lightglue", {"max_keypoints": n})._extract(a)
-        assert feats["keypoints"].shape[1] == n
+        feats = get_matcher("aliked_lightglue", {"max_keypoints": n}).features(a)
+        assert feats["keypoints"].shape == (n, 2) and feats["descriptors"].shape == (n, 128)
 
 
 def test_gray_and_colour_inputs_both_work(data_dir):

@@ -1,0 +1,58 @@
+"""Per-image features of the sparse matchers, cached by content: the same matches as
+without the cache, and N pairs over M images cost M extractions."""
+
+from __future__ import annotations
+
+from itertools import combinations
+
+import numpy as np
+import pytest
+
+from a2pm.cache import Cache
+from a2pm.image_io import read_image, resize_longer
+from a2pm.pipeline import Pipeline
+from a2pm.point_matchers import get_matcher
+
+
+@pytest.fixture(scope="module")
+def images(data_dir):
+    root = data_dir / "sfm" / "fountain-P11" / "images"
+    return [resize_longer(read_image(root / f"000{i}.jpg"), 320)[0] for i in range(3)]
+
+
+@pytest.mark.parametrize("name", ["sift", "xfeat", "xfeat_lighterglue", "aliked_lightglue"])
+def test_cached_features_give_the_same_matches(name, images, tmp_path):
+    conf = {"max_keypoints": 512}
+    plain = get_matcher(name, conf, device="cpu")
+    cached = get_matcher(name, conf, device="cpu", cache=Cache(tmp_path))
+    assert cached.per_image_features
+    pairs = list(combinations(range(3), 2)) * 2  # every pair twice
+    for i, j in pairs:
+        a, b = plain.match(images[i], images[j]), cached.match(images[i], images[j])
+        assert len(a) > 20
+        assert np.array_equal(a.points0, b.points0) and np.array_equal(a.points1, b.points1)
+        assert np.allclose(a.confidence, b.confidence)
+    # 6 pairs over 3 images: 3 extractions (one per image), every other lookup a hit
+    assert cached.feature_stats == {"extractions": 3, "hits": 2 * len(pairs) - 3}
+    assert plain.feature_stats["extractions"] == 2 * len(pairs)
+    # a new matcher on the same store: nothing extracted again
+    again = get_matcher(name, conf, device="cpu", cache=Cache(tmp_path))
+    again.match(images[0], images[1])
+    assert again.feature_stats == {"extractions": 0, "hits": 2}
+
+
+def test_prepare_puts_the_default_matchers_features_in_the_cache(images, tmp_path):
+    pipe = Pipeline({"matcher": "xfeat_lighterglue", "size": 320}, device="cpu",
+                    cache=Cache(tmp_path))
+    assert pipe.prepare(images[0], "none") == {"features": False}
+    assert pipe.prepare(images[0], "none") == {"features": True}
+    pipe.prepare(images[1], "none")
+    pm = pipe._part("matcher", "xfeat_lighterglue", None)
+    before = dict(pm.feature_stats)
+    r = pipe.match(images[0], images[1], area="none")
+    assert len(r.matches) > 20
+    assert pm.feature_stats["extractions"] == before["extractions"]  # both from the cache
+    assert pm.feature_stats["hits"] == before["hits"] + 2
+    # a semi-dense matcher has no per-image features: nothing to prepare
+    star = Pipeline({"matcher": "xfeat_star", "size": 320}, device="cpu", cache=Cache(tmp_path))
+    assert star.prepare(images[0], "none") == {}
