@@ -21,6 +21,7 @@ COMMAND_MODULES = (
     "a2pm.eval.cli",
     "a2pm.eval.bench_match",
     "a2pm.segmentation.cli",
+    "a2pm.sfm.cli",  # a2pm match-pairs, a2pm sfm, a2pm bench pairs
     "service.cli",  # a2pm serve, a2pm bench service (the FastAPI app lives outside the library)
 )
 

@@ -164,6 +164,56 @@ class Client(BaseClient):
         return _finish(results, return_exceptions)
 
 
+    def match_pairs(self, images_dir, pairs: Iterable[Sequence[str]], *, intrinsics=None,
+                    on_result=None, concurrency: int = 4, progress: bool = True,
+                    area: str | None = None, **options) -> list:
+        """Match a pair list of one images folder, each image uploaded once.
+
+        ``pairs``: ``(name0, name1)`` names relative to ``images_dir`` (a pairs file's
+        lines, see ``a2pm.sfm.pairs``); ``intrinsics``: ``{name: K}`` (3x3) or None (the
+        service then answers F).  Each image is uploaded once (``upload``: the service
+        prepares its per-image products) and every pair is matched by reference,
+        ``concurrency`` at a time.  ``on_result(name0, name1, result)`` is called (from a
+        worker thread) as each pair finishes, so a caller can store it at once (this is
+        what ``a2pm match-pairs --server`` and its COLMAP / hloc exporters do); without
+        it the results are returned as ``[(name0, name1, MatchResult), ...]`` in order.
+        The first failure is raised once the pairs in flight are done.
+        """
+        import pathlib
+        from concurrent.futures import FIRST_EXCEPTION, wait
+
+        root = pathlib.Path(images_dir)
+        pairs = [tuple(p) for p in pairs]
+        names = sorted({n for p in pairs for n in p})
+        refs: dict = {}
+        bar = _progress(len(pairs), progress, "a2pm match-pairs")
+        results: list = [None] * len(pairs)
+
+        def one(i: int, a: str, b: str):
+            K = intrinsics or {}
+            r = self.match(refs[a], refs[b], area=area, K0=K.get(a), K1=K.get(b), **options)
+            if on_result is not None:
+                on_result(a, b, r)
+            else:
+                results[i] = (a, b, r)
+            bar.update(1)
+        try:
+            with ThreadPoolExecutor(max_workers=max(1, concurrency)) as ex:
+                uploads = {n: ex.submit(self.upload, root / n, area) for n in names}
+                for n, fut in uploads.items():
+                    refs[n] = fut.result()
+                futures = [ex.submit(one, i, a, b) for i, (a, b) in enumerate(pairs)]
+                done, pending = wait(futures, return_when=FIRST_EXCEPTION)
+                for fut in pending:
+                    fut.cancel()
+                for fut in futures:
+                    if fut.done() and not fut.cancelled() and fut.exception() is not None:
+                        raise fut.exception()
+        finally:
+            bar.close()
+        return [] if on_result is not None else results
+
+
 class AsyncClient(BaseClient):
     """Asynchronous twin: ``async with AsyncClient(url) as c: r = await c.match(a, b)``."""
 
@@ -248,14 +298,14 @@ class _NoBar:
         pass
 
 
-def _progress(total: int, enabled: bool) -> Any:
+def _progress(total: int, enabled: bool, desc: str = "a2pm match") -> Any:
     if not enabled:
         return _NoBar()
     try:
         from tqdm.auto import tqdm
     except ImportError:  # tqdm is optional: no bar then
         return _NoBar()
-    return tqdm(total=total, unit="pair", desc="a2pm match")
+    return tqdm(total=total, unit="pair", desc=desc)  # with pairs/s and the ETA
 
 
 def _finish(results: list, return_exceptions: bool) -> list:

@@ -1,0 +1,115 @@
+"""``a2pm match-pairs``, ``a2pm sfm`` and ``a2pm bench pairs``."""
+
+from __future__ import annotations
+
+import json
+
+from ..errors import InputError
+
+__all__ = ["register"]
+
+
+def _common(p, defaults) -> None:
+    p.add_argument("--images", required=True, metavar="DIR",
+                   help="the images folder; image names are paths relative to it")
+    p.add_argument("--out", required=True, metavar="OUT_DIR",
+                   help="database.db, features.h5, matches.h5, pairs.txt (and the stored pair "
+                        "matches, so that a second run resumes)")
+    p.add_argument("--cameras", metavar="cameras.jsonl",
+                   help="intrinsics per image (K; R, t optional ground truth); without it "
+                        "fundamental matrices, and COLMAP estimates the focal length")
+    which = p.add_mutually_exclusive_group()
+    which.add_argument("--pairs", metavar="pairs.txt",
+                       help="one pair of image names per line, separated by a space")
+    which.add_argument("--exhaustive", action="store_true", help="all pairs (the default)")
+    which.add_argument("--sequential", type=int, metavar="N",
+                       help="each image (by sorted name) with the next N")
+    p.add_argument("--preset", default="default", help="named settings: "
+                   "default, aliked, dmesa, dmesa-aliked, fast (a2pm.sfm.presets)")
+    p.add_argument("--area", help=f"area method: none, dmesa, mesa (default {defaults['area']})")
+    p.add_argument("--matcher", help=f"point matcher (default {defaults['matcher']})")
+    p.add_argument("--size", type=int, help=f"matching size, longer side (default {defaults['size']})")
+    p.add_argument("--max-keypoints", type=int, metavar="N",
+                   help="the point matcher's keypoints per image (its default otherwise)")
+    p.add_argument("--grid", type=float, dest="grid_px", metavar="PX",
+                   help=f"keypoint merge grid in pixels at the matching size "
+                        f"(default {defaults['grid_px']}; 0: exact coordinates only)")
+    p.add_argument("--server", metavar="URL", help="match through a running a2pm service")
+    p.add_argument("--api-key", help="the service's API key (with --server)")
+    p.add_argument("--workers", type=int, default=4,
+                   help="requests in flight with --server (default 4); local matching runs "
+                        "one pair at a time on every core")
+    p.add_argument("--device", default="auto", help="auto, cpu, cuda, ... (local matching)")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace what OUT_DIR holds from other settings")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def _kwargs(args) -> dict:
+    from .run import resolve_conf
+    if args.workers < 1:
+        raise InputError(f"--workers must be at least 1, got {args.workers}", field="workers")
+    conf = resolve_conf(args.preset, area=args.area, matcher=args.matcher, size=args.size,
+                        grid_px=args.grid_px)
+    if args.max_keypoints is not None:
+        conf = resolve_conf(conf, matcher_conf={**conf["matcher_conf"],
+                                                "max_keypoints": args.max_keypoints})
+    pipeline = None
+    if not args.server:
+        from ..cache import Cache
+        from ..pipeline import Pipeline
+        pipeline = Pipeline(device=args.device, cache=Cache())
+    return dict(conf=conf, images=args.images, out=args.out, cameras=args.cameras,
+                pairs=args.pairs, exhaustive=args.exhaustive, sequential=args.sequential,
+                server=args.server, workers=args.workers, overwrite=args.overwrite,
+                progress=not args.no_progress, pipeline=pipeline, api_key=args.api_key)
+
+
+def _match_pairs(args) -> int:
+    from .run import match_pairs
+    done = match_pairs(**_kwargs(args))
+    keys = ("n_pairs", "n_matched", "n_skipped", "images", "keypoints", "matches",
+            "inlier_matches", "verified_pairs", "pairs_per_second", "seconds")
+    print(json.dumps({k: done[k] for k in keys}))
+    return 0
+
+
+def _sfm(args) -> int:
+    from .run import sfm
+    print(json.dumps(sfm(**_kwargs(args)), indent=1))
+    return 0
+
+
+def _bench(args) -> int:
+    from .bench import bench_pairs
+    out = bench_pairs(args.images, matcher=args.matcher, area=args.area, size=args.size,
+                      max_keypoints=args.max_keypoints, limit=args.limit, device=args.device)
+    text = json.dumps(out, indent=1)
+    if args.json:
+        from pathlib import Path
+
+        from ._io import atomic_write_text
+        atomic_write_text(Path(args.json), text + "\n")
+    print(text)
+    return 0
+
+
+def register(commands, bench) -> None:
+    from .run import default_conf
+    p = commands.add_parser("match-pairs", help="match a pair list; COLMAP database and hloc files")
+    _common(p, default_conf)
+    p.set_defaults(func=_match_pairs)
+    p = commands.add_parser("sfm", help="match-pairs, then pycolmap's incremental mapping")
+    _common(p, default_conf)
+    p.set_defaults(func=_sfm)
+    p = bench.add_parser("pairs", help="pairs/s of exhaustive matching with and without "
+                                       "the per-image feature cache")
+    p.add_argument("--images", required=True, metavar="DIR")
+    p.add_argument("--matcher", help=f"default {default_conf['matcher']} (a2pm sfm's)")
+    p.add_argument("--area", default="none")
+    p.add_argument("--size", type=int, help=f"default {default_conf['size']}")
+    p.add_argument("--max-keypoints", type=int, help="default a2pm sfm's")
+    p.add_argument("--limit", type=int, help="the first N images only")
+    p.add_argument("--device", default="auto")
+    p.add_argument("--json", help="also write the result here")
+    p.set_defaults(func=_bench)

@@ -1,0 +1,141 @@
+"""``match_pairs`` and ``sfm``: the steps of :mod:`a2pm.sfm` in order, as the commands run them.
+
+``conf`` (merged with :data:`default_conf`, or a preset's name from :data:`presets`):
+
+- ``area``, ``matcher``, ``size``, ``matcher_conf``: the matching (as
+  :meth:`a2pm.pipeline.Pipeline.match`);
+- ``grid_px``: the keypoint merge grid (:mod:`a2pm.sfm.merge`);
+- ``mapping``: overrides of :data:`a2pm.sfm.reconstruction.default_conf`.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import sys
+import time
+from pathlib import Path
+from typing import Any, Mapping
+
+from ..config import merge_conf
+from ..errors import ConfigError, InputError
+from . import export, pairs as pairs_step, reconstruction
+from ._io import PairStore, cameras_digest, check_settings, read_cameras
+from .match import check_options, image_size, match_local, match_remote
+
+__all__ = ["default_conf", "presets", "resolve_conf", "match_pairs", "sfm"]
+
+log = logging.getLogger(__name__)
+
+default_conf = {
+    "area": "none",       # choice: plain matching registers all of fountain-P11 (docs/sfm.md)
+    # choice, measured on fountain-P11 (docs/sfm.md): as accurate as ALIKED+LightGlue there,
+    # and faster on a CPU
+    "matcher": "xfeat_lighterglue",
+    "size": 1024,         # choice: the longer side SfM images are matched at (hloc: 1024-1600)
+    # overrides of the point matcher's default_conf; choice, measured on fountain-P11 with
+    # xfeat_lighterglue at 1024 (docs/sfm.md): 2048 keypoints instead of XFeat's 4096 give the
+    # same camera positions (4.3 mm median either way) 3.3x faster, LighterGlue's cost being
+    # quadratic in the keypoints; ALIKED+LightGlue's own default is 2048 too
+    "matcher_conf": {"max_keypoints": 2048},
+    "grid_px": 1.0,       # see a2pm.sfm.merge
+    "mapping": {},        # see a2pm.sfm.reconstruction.default_conf
+}
+
+#: named presets (hloc style): ``conf="aliked"`` or ``--preset aliked``
+presets: dict[str, dict[str, Any]] = {
+    "default": {},
+    "aliked": {"matcher": "aliked_lightglue"},
+    "dmesa": {"area": "dmesa"},
+    "dmesa-aliked": {"area": "dmesa", "matcher": "aliked_lightglue"},
+    "fast": {"size": 640},
+}
+
+
+def resolve_conf(conf: str | Mapping | None = None, **overrides) -> Mapping[str, Any]:
+    """A preset by name or a dict of overrides, then ``overrides`` (None values ignored)."""
+    if isinstance(conf, str):
+        if conf not in presets:
+            raise ConfigError(f"unknown preset {conf!r}; allowed: {', '.join(presets)}",
+                              field="preset")
+        conf = presets[conf]
+    merged = {k: dict(v) if isinstance(v, Mapping) else v for k, v in (conf or {}).items()}
+    merged.update({k: v for k, v in overrides.items() if v is not None})
+    return merge_conf(default_conf, merged, owner="sfm")
+
+
+def _prepare(conf, images, out, cameras, pairs, exhaustive, sequential, overwrite):
+    """Everything checked and the folder claimed before any matching (bad input writes
+    nothing)."""
+    images, out = Path(images), Path(out)
+    if out.exists() and not out.is_dir():
+        raise InputError(f"--out: {out} exists and is not a folder", field="out")
+    names, pair_list = pairs_step.main(images, pairs, exhaustive, sequential)
+    used = sorted({n for p in pair_list for n in p})
+    sizes = {n: image_size(images / n, n) for n in used}
+    cams = read_cameras(cameras, images, used) if cameras else None
+    for n in used if cams else ():
+        if (cams[n].width, cams[n].height) != sizes[n]:
+            raise InputError(f"--cameras: {n} is {cams[n].width}x{cams[n].height} in {cameras} "
+                             f"but {sizes[n][0]}x{sizes[n][1]} on disk", field="cameras")
+    options = {"area": conf["area"], "matcher": conf["matcher"], "size": conf["size"],
+               "matcher_conf": dict(conf["matcher_conf"])}
+    check_options(options)
+    settings = {**options, "grid_px": conf["grid_px"], "images": str(images.resolve()),
+                "cameras": cameras_digest(cams)}
+    check_settings(out, settings, overwrite)
+    scales = {n: conf["size"] / max(sizes[n]) for n in used}
+    return images, out, pair_list, sizes, cams, options, scales
+
+
+def match_pairs(conf: str | Mapping | None, images: str | os.PathLike, out: str | os.PathLike,
+                cameras: str | os.PathLike | None = None, pairs: str | os.PathLike | None = None,
+                exhaustive: bool = False, sequential: int | None = None,
+                server: str | None = None, workers: int | None = None, overwrite: bool = False,
+                progress: bool = True, pipeline=None, api_key: str | None = None) -> dict:
+    """Match the pairs of ``images`` into ``out`` (resumable), then write ``database.db``,
+    ``features.h5``, ``matches.h5`` and ``pairs.txt``.  Returns counts and timings."""
+    t0 = time.perf_counter()
+    conf = resolve_conf(conf)
+    images, out, pair_list, sizes, cams, options, scales = _prepare(
+        conf, images, out, cameras, pairs, exhaustive, sequential, overwrite)
+    store = PairStore(out)
+    todo = [p for p in pair_list if not store.has(*p)]
+    if len(todo) < len(pair_list):
+        log.info("%d of %d pairs already matched in %s", len(pair_list) - len(todo),
+                 len(pair_list), out)
+    t_match = time.perf_counter()
+    if todo and server:
+        match_remote(server, images, todo, store, cams, options, workers or 4, progress, api_key)
+    elif todo:
+        if pipeline is None:
+            from ..cache import Cache
+            from ..pipeline import Pipeline
+            pipeline = Pipeline(cache=Cache())
+        match_local(pipeline, images, todo, store, cams, options, progress)
+    match_s = time.perf_counter() - t_match
+    counts = export.main({"grid_px": conf["grid_px"]}, out, pair_list, sizes, scales, cams)
+    return {"n_pairs": len(pair_list), "n_matched": len(todo),
+            "n_skipped": len(pair_list) - len(todo), "match_seconds": match_s,
+            "pairs_per_second": len(todo) / match_s if todo and match_s > 0 else None,
+            "seconds": time.perf_counter() - t0, "intrinsics": cams,
+            **counts}
+
+
+def sfm(conf: str | Mapping | None, images: str | os.PathLike, out: str | os.PathLike,
+        cameras: str | os.PathLike | None = None, **kwargs) -> dict:
+    """:func:`match_pairs`, then pycolmap's incremental mapping; writes ``OUT_DIR/model``
+    and ``OUT_DIR/summary.json`` and returns the summary."""
+    t0 = time.perf_counter()
+    conf = resolve_conf(conf)
+    done = match_pairs(conf, images, out, cameras=cameras, **kwargs)
+    cams = done["intrinsics"]
+    model = reconstruction.main(conf["mapping"], out, images, known_intrinsics=cams is not None)
+    summary = reconstruction.summarize(model, done["images"], done["n_pairs"],
+                                       time.perf_counter() - t0, cams)
+    reconstruction.write_summary(Path(out), summary)
+    if summary["n_registered"] == 0:
+        print(f"a2pm sfm: no image was registered ({done['verified_pairs']} of "
+              f"{done['n_pairs']} pairs verified); see {Path(out) / 'summary.json'}",
+              file=sys.stderr)
+    return summary

@@ -1,0 +1,280 @@
+"""SfM export on real fountain-P11 images: pair lists, the merged keypoints, the COLMAP
+database and hloc's h5 files read back with their own libraries, tracks across a chain,
+resume after a killed run, a real reconstruction, and the bad input of issue 12."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pycolmap
+import pytest
+
+from a2pm.cache import Cache
+from a2pm.cli import main as cli
+from a2pm.errors import ConfigError, InputError
+from a2pm.pipeline import Pipeline
+from a2pm.sfm import match_pairs, sfm
+from a2pm.sfm import h5 as h5io
+from a2pm.sfm.merge import one_to_one
+from a2pm.sfm.pairs import exhaustive_pairs, read_pairs, sequential_pairs
+
+pytestmark = pytest.mark.slow
+
+# small: the whole file stays within a few minutes on 2 cores
+CONF = {"area": "none", "matcher": "xfeat_lighterglue", "size": 512,
+        "matcher_conf": {"max_keypoints": 1024}}
+
+
+@pytest.fixture(scope="module")
+def fountain(data_dir) -> Path:
+    return data_dir / "sfm" / "fountain-P11"
+
+
+@pytest.fixture(scope="module")
+def pipeline(tmp_path_factory):
+    """One pipeline (models loaded once) on one cache: each image's features extracted once."""
+    return Pipeline(device="cpu", cache=Cache(tmp_path_factory.mktemp("cache")))
+
+
+def pairs_file(path: Path, pairs) -> Path:
+    path.write_text("".join(f"{a} {b}\n" for a, b in pairs))
+    return path
+
+
+@pytest.fixture(scope="module")
+def chain(fountain, pipeline, tmp_path_factory):
+    """0000-0001 and 0001-0002 only, matched and mapped: a point seen in 0000 and 0002 can
+    only reach both through 0001's merged keypoints."""
+    root = tmp_path_factory.mktemp("chain")
+    pf = pairs_file(root / "chain.txt", [("0000.jpg", "0001.jpg"), ("0001.jpg", "0002.jpg")])
+    out = root / "out"
+    summary = sfm(CONF, fountain / "images", out, cameras=fountain / "cameras.jsonl",
+                  pairs=pf, progress=False, pipeline=pipeline)
+    return out, summary
+
+
+def test_pair_lists(fountain, tmp_path):
+    names = [f"{i:04d}.jpg" for i in range(5)]
+    assert len(exhaustive_pairs(names)) == 10
+    assert sequential_pairs(names, 2) == [("0000.jpg", "0001.jpg"), ("0000.jpg", "0002.jpg"),
+                                          ("0001.jpg", "0002.jpg"), ("0001.jpg", "0003.jpg"),
+                                          ("0002.jpg", "0003.jpg"), ("0002.jpg", "0004.jpg"),
+                                          ("0003.jpg", "0004.jpg")]
+    pf = tmp_path / "p.txt"
+    pf.write_text("# comment\n0000.jpg 0001.jpg\n\n0001.jpg 0000.jpg\n0002.jpg   0003.jpg\n")
+    assert read_pairs(pf, names) == [("0000.jpg", "0001.jpg"), ("0002.jpg", "0003.jpg")]
+    pf.write_text("0000.jpg 0001.jpg\n0000.jpg\n")
+    with pytest.raises(InputError, match=r"p\.txt line 2: expected two image names"):
+        read_pairs(pf, names)
+    pf.write_text("0000.jpg 0001.jpg\n0001.jpg 0002.jpg\n0003.jpg 9999.jpg\n")
+    with pytest.raises(InputError, match=r"line 3: no image '9999\.jpg'"):
+        read_pairs(pf, names)
+
+
+def test_one_to_one_keeps_the_best_match_per_keypoint():
+    k0 = np.array([0, 0, 1, 2, 2, 3])
+    k1 = np.array([5, 6, 6, 7, 7, 8])
+    keep = one_to_one(k0, k1, np.array([0.9, 0.5, 0.8, 0.3, 0.4, 0.1]))
+    kept = {(int(a), int(b)) for a, b in zip(k0[keep], k1[keep])}
+    assert kept == {(0, 5), (1, 6), (2, 7), (3, 8)}
+
+
+def test_chain_database_and_h5_read_back(chain):
+    out, summary = chain
+    db = pycolmap.Database.open(str(out / "database.db"))
+    try:
+        images = {im.name: im.image_id for im in db.read_all_images()}
+        assert sorted(images) == ["0000.jpg", "0001.jpg", "0002.jpg"]
+        assert db.num_cameras() == 1  # fountain-P11: one K for all images
+        cam = db.read_all_cameras()[0]
+        assert cam.model_name == "PINHOLE" and cam.width == 1536 and cam.height == 1024
+        assert np.allclose(cam.params, [1379.74, 1382.08, 760.595, 503.655])
+        total_kps = 0
+        for name, image_id in images.items():
+            kps = db.read_keypoints(image_id)
+            h5 = h5io.read_features(out / "features.h5", name)
+            assert len(kps) == len(h5) > 500
+            assert np.allclose(kps[:, :2], h5 + 0.5, atol=1e-3)  # COLMAP's pixel convention
+            total_kps += len(kps)
+        assert db.num_keypoints() == total_kps
+        n_matches = 0
+        for a, b in [("0000.jpg", "0001.jpg"), ("0001.jpg", "0002.jpg")]:
+            m = db.read_matches(images[a], images[b]).astype(np.int64)
+            h5m, scores = h5io.read_matches(out / "matches.h5", a, b)
+            assert len(m) > 300 and len(h5m) == len(m) and (scores > 0).all()
+            assert {tuple(x) for x in m} == {tuple(x) for x in h5m}
+            assert len(np.unique(m[:, 0])) == len(m) == len(np.unique(m[:, 1]))  # one-to-one
+            tvg = db.read_two_view_geometry(images[a], images[b])
+            assert tvg.config == pycolmap.TwoViewGeometryConfiguration.CALIBRATED
+            inl = {tuple(x) for x in tvg.inlier_matches.astype(np.int64)}
+            assert 0.5 * len(m) < len(inl) <= len(m) and inl <= {tuple(x) for x in m}
+            n_matches += len(m)
+        assert db.num_matches() == n_matches
+    finally:
+        db.close()
+    assert (out / "pairs.txt").read_text() == "0000.jpg 0001.jpg\n0001.jpg 0002.jpg\n"
+    assert not [p for p in out.rglob(".tmp-*")]
+
+
+def test_chain_gives_tracks_of_length_three(chain):
+    out, summary = chain
+    assert summary["n_registered"] == 3
+    rec = pycolmap.Reconstruction(out / "model")
+    lengths = np.array([p.track.length() for p in rec.points3D.values()])
+    assert (lengths == 3).sum() > 100, np.bincount(lengths)
+    assert set(json.loads((out / "summary.json").read_text())) == {
+        "n_images", "n_registered", "n_points3d", "mean_reprojection_error_px",
+        "mean_track_length", "n_pairs", "seconds", "position_error_median",
+        "rotation_error_median_deg", "registered_names"}
+
+
+def test_five_image_reconstruction_registers_all(fountain, pipeline, tmp_path):
+    pf = pairs_file(tmp_path / "p.txt", exhaustive_pairs([f"{i:04d}.jpg" for i in range(5)]))
+    summary = sfm(CONF, fountain / "images", tmp_path / "out", cameras=fountain / "cameras.jsonl",
+                  pairs=pf, progress=False, pipeline=pipeline)
+    assert summary["n_registered"] == summary["n_images"] == 5 and summary["n_pairs"] == 10
+    assert summary["n_points3d"] > 500 and summary["mean_reprojection_error_px"] < 1.5
+    assert summary["mean_track_length"] > 3.0
+    gt = [json.loads(line) for line in (fountain / "cameras.jsonl").read_text().splitlines()][:5]
+    centres = np.array([-np.array(c["R"]).T @ np.array(c["t"]) for c in gt])
+    extent = max(np.linalg.norm(a - b) for a in centres for b in centres)
+    assert summary["position_error_median"] < 0.02 * extent
+    assert summary["rotation_error_median_deg"] < 1.0
+    # the per-image features: 5 images extracted once (by this test or the chain's), 10 pairs
+    pm = pipeline._part("matcher", "xfeat_lighterglue", CONF["matcher_conf"])
+    assert pm.feature_stats["extractions"] <= 5 and pm.feature_stats["hits"] >= 20 - 5
+
+
+def test_without_intrinsics_fundamental_matrices(fountain, pipeline, tmp_path):
+    pf = pairs_file(tmp_path / "p.txt", [("0004.jpg", "0005.jpg")])
+    done = match_pairs(CONF, fountain / "images", tmp_path / "out", pairs=pf, progress=False,
+                       pipeline=pipeline)
+    assert done["verified_pairs"] == 1 and done["cameras"] == 1
+    db = pycolmap.Database.open(str(tmp_path / "out" / "database.db"))
+    try:
+        cam = db.read_all_cameras()[0]
+        assert cam.model_name == "SIMPLE_RADIAL" and not cam.has_prior_focal_length
+        assert np.isclose(cam.params[0], 1.2 * 1536)
+        tvg = db.read_two_view_geometries()[1][0]
+        assert tvg.config == pycolmap.TwoViewGeometryConfiguration.UNCALIBRATED
+        assert len(tvg.inlier_matches) > 100
+    finally:
+        db.close()
+
+
+def run_cli(*args) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "a2pm.cli", *map(str, args)],
+                          capture_output=True, text=True, timeout=600,
+                          env={**os.environ, "OMP_WAIT_POLICY": "PASSIVE"})
+
+
+def test_resume_after_a_killed_run(fountain, tmp_path):
+    pf = pairs_file(tmp_path / "p.txt", exhaustive_pairs([f"{i:04d}.jpg" for i in range(6, 11)]))
+    out = tmp_path / "out"
+    args = ["match-pairs", "--images", fountain / "images", "--pairs", pf, "--out", out,
+            "--size", 320, "--no-progress"]
+    env = {**os.environ, "OMP_WAIT_POLICY": "PASSIVE", "A2PM_CACHE_DIR": str(tmp_path / "c")}
+    proc = subprocess.Popen([sys.executable, "-m", "a2pm.cli", *map(str, args)], env=env,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    deadline = time.monotonic() + 300
+    while time.monotonic() < deadline and not list((out / "pairs").glob("*.npz")):
+        assert proc.poll() is None, proc.stderr.read().decode()
+        time.sleep(0.01)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    done = {p: p.stat().st_mtime_ns for p in (out / "pairs").glob("*.npz")}
+    assert 1 <= len(done) < 10 and not (out / "database.db").exists()
+    for p in done:  # every stored pair is whole
+        np.load(p)["points0"]
+    again = subprocess.run([sys.executable, "-m", "a2pm.cli", *map(str, args)], env=env,
+                           capture_output=True, text=True, timeout=600)
+    assert again.returncode == 0, again.stderr
+    report = json.loads(again.stdout)
+    assert report["n_skipped"] == len(done) and report["n_matched"] == 10 - len(done)
+    assert all(p.stat().st_mtime_ns == t for p, t in done.items())  # not redone
+    assert report["verified_pairs"] >= 8 and (out / "database.db").is_file()
+    assert not [p for p in out.rglob(".tmp-*")]
+    # the same folder with other settings is refused, and nothing in it changes
+    before = (out / "database.db").stat().st_mtime_ns
+    other = run_cli(*args[:-3], "--size", 256)
+    assert other.returncode == 2 and other.stderr.count("\n") == 1
+    assert "other settings" in other.stderr and "size 320 (now 256)" in other.stderr
+    assert (out / "database.db").stat().st_mtime_ns == before
+
+
+def write_blank(path: Path) -> None:
+    cv2.imwrite(str(path), np.full((240, 320), 128, np.uint8))
+
+
+def test_bad_input_one_line_exit_2_nothing_written(fountain, tmp_path, capsys):
+    out = tmp_path / "out"
+    empty = tmp_path / "empty"
+    empty.mkdir()
+
+    def fails(*args, expect):
+        assert cli([*map(str, args), "--out", str(out), "--no-progress"]) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and expect in err, err
+        assert not out.exists()
+    fails("match-pairs", "--images", empty, expect="no images in")
+    pf = tmp_path / "p.txt"
+    pf.write_text("0000.jpg 0001.jpg\n0001.jpg,0002.jpg\n")
+    fails("sfm", "--images", fountain / "images", "--pairs", pf, expect="p.txt line 2")
+    pf.write_text("0000.jpg 0001.jpg\n0001.jpg missing.jpg\n")
+    fails("sfm", "--images", fountain / "images", "--pairs", pf,
+          expect="line 2: no image 'missing.jpg'")
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    (bad / "broken.jpg").write_bytes(b"not a jpeg at all")
+    write_blank(bad / "blank.png")
+    fails("match-pairs", "--images", bad, expect="image broken.jpg: cannot read")
+    fails("match-pairs", "--images", fountain / "images", "--matcher", "magic",
+          expect="unknown matcher 'magic'")
+    fails("match-pairs", "--images", fountain / "images", "--cameras", tmp_path / "nope.jsonl",
+          expect="--cameras: cannot read")
+    out.mkdir()
+    (out / "database.db").write_bytes(b"someone else's")
+    assert cli(["match-pairs", "--images", str(fountain / "images"), "--out", str(out)]) == 2
+    assert "without a settings.json" in capsys.readouterr().err
+    assert (out / "database.db").read_bytes() == b"someone else's"
+
+
+def test_pair_without_matches_and_nothing_registered(fountain, tmp_path, capsys):
+    images = tmp_path / "images"
+    images.mkdir()
+    write_blank(images / "blank.png")
+    os.symlink(fountain / "images" / "0000.jpg", images / "0000.jpg")
+    out = tmp_path / "out"
+    assert cli(["sfm", "--images", str(images), "--out", str(out), "--size", "320",
+                "--no-progress"]) == 0
+    captured = capsys.readouterr()
+    assert "no image was registered" in captured.err
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["n_registered"] == 0 and summary["n_images"] == 2 and summary["n_pairs"] == 1
+    assert json.loads(captured.out) == summary
+    db = pycolmap.Database.open(str(out / "database.db"))
+    try:
+        assert db.num_images() == 2 and db.num_matches() == 0
+        assert db.num_verified_image_pairs() == 0
+    finally:
+        db.close()
+    m, _ = h5io.read_matches(out / "matches.h5", "0000.jpg", "blank.png")
+    assert len(m) == 0
+    assert not (out / "model").exists()
+
+
+def test_unknown_preset_and_setting():
+    from a2pm.sfm import resolve_conf
+    with pytest.raises(ConfigError, match="unknown preset"):
+        resolve_conf("fastest")
+    with pytest.raises(ConfigError, match="unknown setting 'grid'"):
+        resolve_conf({"grid": 2})
+    assert resolve_conf("aliked", size=640)["matcher"] == "aliked_lightglue"
