@@ -1,6 +1,8 @@
 """Two-view geometry: relative pose, fundamental matrix, homography, errors, AUC.
 
-Robust estimation uses MAGSAC++ (OpenCV ``USAC_MAGSAC``).  Conventions: points
+Robust estimation, by ``estimator``: ``"opencv"`` (MAGSAC++, OpenCV ``USAC_MAGSAC``; SPEC 7,
+the default) or ``"poselib"`` (PoseLib's LO-RANSAC with non-linear refinement, BSD-3);
+each with its own default threshold (:data:`DEFAULT_THRESHOLDS`).  Conventions: points
 are ``N x 2`` pixel arrays; a pose (R, t) maps camera-0 coordinates to camera 1,
 ``X1 = R X0 + t`` with ``|t| = 1``, exactly what ``cv2.recoverPose`` estimates.
 """
@@ -13,7 +15,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from .errors import InputError
+from .errors import ConfigError, InputError
 
 logger = logging.getLogger(__name__)
 
@@ -21,7 +23,7 @@ __all__ = [
     "Pose", "check_intrinsics", "estimate_pose", "estimate_fundamental", "estimate_homography",
     "sampson_distance", "symmetric_epipolar_distance", "fundamental_from_pose",
     "rotation_error_deg", "translation_error_deg", "pose_error_deg", "pose_auc",
-    "scale_intrinsics",
+    "scale_intrinsics", "ESTIMATORS", "DEFAULT_THRESHOLDS", "check_estimator",
 ]
 
 # SPEC.md section 7: MAGSAC++, 0.5 px / mean focal length, confidence 0.99999, 10000 iterations
@@ -29,6 +31,56 @@ POSE_THRESHOLD_PX = 0.5
 POSE_CONFIDENCE = 0.99999
 POSE_MAX_ITERS = 10000
 MIN_MATCHES = 5
+
+#: the robust estimators, and each one's default inlier threshold in pixels per model
+ESTIMATORS = ("opencv", "poselib")
+DEFAULT_THRESHOLDS = {
+    # SPEC 7: MAGSAC++ at 0.5 px for E; SPEC 6: 1 px for F; 3 px, the usual H benchmark setting
+    "opencv": {"essential": POSE_THRESHOLD_PX, "fundamental": 1.0, "homography": 3.0},
+    # choice: LO-RANSAC scores inliers with a hard threshold, so it wants a wider one than
+    # MAGSAC++'s marginalised 0.5 px (issue 11: xfeat_lighterglue@640 AUC@10 at 1 px, temple
+    # 58.7 -> 67.1, rgbd 79.6 -> 83.2, kitti00 72.2 -> 73.6 over MAGSAC++ at 0.5 px)
+    "poselib": {"essential": 1.0, "fundamental": 1.0, "homography": 3.0},
+}
+
+
+def check_estimator(estimator: str, threshold_px: float | None = None,
+                    field: str = "estimator") -> None:
+    """A ConfigError naming the field unless ``estimator`` is known and the threshold positive."""
+    if estimator not in ESTIMATORS:
+        raise ConfigError(f"unknown estimator {estimator!r}; allowed: {', '.join(ESTIMATORS)}",
+                          field=field)
+    if threshold_px is not None and (isinstance(threshold_px, bool) or
+                                     not isinstance(threshold_px, (int, float)) or
+                                     not np.isfinite(threshold_px) or not 0 < threshold_px <= 100):
+        raise ConfigError(f"estimator_threshold must be a number of pixels in (0, 100], got "
+                          f"{threshold_px!r}", field="estimator_threshold")
+
+
+def _threshold(estimator: str, model: str, threshold_px: float | None) -> float:
+    check_estimator(estimator, threshold_px)
+    return DEFAULT_THRESHOLDS[estimator][model] if threshold_px is None else float(threshold_px)
+
+
+def _poselib():
+    try:
+        import poselib
+    except ImportError:  # pragma: no cover - in the lock; a user may uninstall it
+        raise ConfigError("estimator 'poselib' needs the poselib package (pip install poselib)",
+                          field="estimator") from None
+    return poselib
+
+
+def _poselib_ransac(threshold_key: str, threshold: float, confidence: float, max_iters: int) -> dict:
+    return {threshold_key: float(threshold), "success_prob": float(confidence),
+            "max_iterations": int(max_iters), "min_iterations": min(1000, int(max_iters))}
+
+
+def _poselib_camera(K: np.ndarray) -> dict:
+    # PINHOLE: fx, fy, cx, cy; the size only bounds nothing in relative pose, taken from K
+    return {"model": "PINHOLE", "width": int(round(2 * K[0, 2] + 1)),
+            "height": int(round(2 * K[1, 2] + 1)),
+            "params": [float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2])]}
 
 
 @dataclass(frozen=True)
@@ -93,18 +145,33 @@ def _robust(estimate, what: str, fallback: int = cv2.RANSAC):
         return None, None
 
 
-def estimate_pose(points0, points1, K0, K1, threshold_px: float = POSE_THRESHOLD_PX,
-                  confidence: float = POSE_CONFIDENCE, max_iters: int = POSE_MAX_ITERS) -> Pose | None:
-    """Relative pose from matches: essential matrix with MAGSAC++ then ``recoverPose``.
+def estimate_pose(points0, points1, K0, K1, threshold_px: float | None = None,
+                  confidence: float = POSE_CONFIDENCE, max_iters: int = POSE_MAX_ITERS,
+                  estimator: str = "opencv") -> Pose | None:
+    """Relative pose from matches: with ``"opencv"`` the essential matrix with MAGSAC++ then
+    ``recoverPose``; with ``"poselib"`` LO-RANSAC on the 5-point solver with refinement.
+    ``threshold_px`` None: the estimator's default (:data:`DEFAULT_THRESHOLDS`).
 
     Returns None when there are too few matches or no model is found.
     """
+    threshold_px = _threshold(estimator, "essential", threshold_px)
     p0, p1 = _points(points0, "points0"), _points(points1, "points1")
     K0, K1 = check_intrinsics(K0, "K0"), check_intrinsics(K1, "K1")
     if len(p0) != len(p1):
         raise InputError("points0 and points1 must have the same length", field="points1")
     if len(p0) < MIN_MATCHES:
         return None
+    if estimator == "poselib":
+        pose, info = _poselib().estimate_relative_pose(
+            p0, p1, _poselib_camera(K0), _poselib_camera(K1),
+            _poselib_ransac("max_epipolar_error", threshold_px, confidence, max_iters), {})
+        inliers = np.asarray(info.get("inliers", []), dtype=bool)
+        t = np.asarray(pose.t, dtype=np.float64)
+        if info.get("num_inliers", 0) < MIN_MATCHES or len(inliers) != len(p0) or \
+                not np.linalg.norm(t) > 0:
+            return None
+        return Pose(R=np.asarray(pose.R, dtype=np.float64), t=t / np.linalg.norm(t),
+                    inliers=inliers)
     n0 = (p0 - K0[[0, 1], [2, 2]]) / K0[[0, 1], [0, 1]]
     n1 = (p1 - K1[[0, 1], [2, 2]]) / K1[[0, 1], [0, 1]]
     thr = threshold_px / np.mean([K0[0, 0], K0[1, 1], K1[0, 0], K1[1, 1]])
@@ -124,12 +191,27 @@ def estimate_pose(points0, points1, K0, K1, threshold_px: float = POSE_THRESHOLD
     return Pose(R=best[1], t=best[2] / np.linalg.norm(best[2]), inliers=best[3])
 
 
-def estimate_fundamental(points0, points1, threshold_px: float = 1.0, confidence: float = 0.99999,
-                         max_iters: int = 10000):
-    """Fundamental matrix with MAGSAC++; returns (F, inlier mask) or (None, None)."""
+def _poselib_model(fn, p0, p1, key: str, threshold: float, confidence: float, max_iters: int,
+                   minimum: int):
+    M, info = fn(p0, p1, _poselib_ransac(key, threshold, confidence, max_iters), {})
+    inliers = np.asarray(info.get("inliers", []), dtype=bool)
+    if info.get("num_inliers", 0) < minimum or len(inliers) != len(p0):
+        return None, None
+    return np.asarray(M, dtype=np.float64), inliers
+
+
+def estimate_fundamental(points0, points1, threshold_px: float | None = 1.0,
+                         confidence: float = 0.99999, max_iters: int = 10000,
+                         estimator: str = "opencv"):
+    """Fundamental matrix with MAGSAC++ (``"opencv"``) or LO-RANSAC (``"poselib"``);
+    returns (F, inlier mask) or (None, None)."""
+    threshold_px = _threshold(estimator, "fundamental", threshold_px)
     p0, p1 = _points(points0, "points0"), _points(points1, "points1")
     if len(p0) < 8:
         return None, None
+    if estimator == "poselib":
+        return _poselib_model(_poselib().estimate_fundamental, p0, p1, "max_epipolar_error",
+                              threshold_px, confidence, max_iters, 8)
     F, mask = _robust(lambda method: cv2.findFundamentalMat(p0, p1, method, threshold_px,
                                                             confidence, max_iters),
                       "fundamental matrix", fallback=cv2.FM_RANSAC)
@@ -138,12 +220,18 @@ def estimate_fundamental(points0, points1, threshold_px: float = 1.0, confidence
     return F, mask.ravel() > 0
 
 
-def estimate_homography(points0, points1, threshold_px: float = 3.0, confidence: float = 0.99999,
-                        max_iters: int = 10000):
-    """Homography ``x1 ~ H x0`` with MAGSAC++; returns (H, inlier mask) or (None, None)."""
+def estimate_homography(points0, points1, threshold_px: float | None = 3.0,
+                        confidence: float = 0.99999, max_iters: int = 10000,
+                        estimator: str = "opencv"):
+    """Homography ``x1 ~ H x0`` with MAGSAC++ (``"opencv"``) or LO-RANSAC (``"poselib"``);
+    returns (H, inlier mask) or (None, None)."""
+    threshold_px = _threshold(estimator, "homography", threshold_px)
     p0, p1 = _points(points0, "points0"), _points(points1, "points1")
     if len(p0) < 4:
         return None, None
+    if estimator == "poselib":
+        return _poselib_model(_poselib().estimate_homography, p0, p1, "max_reproj_error",
+                              threshold_px, confidence, max_iters, 4)
     H, mask = _robust(lambda method: cv2.findHomography(p0, p1, method, threshold_px,
                                                         maxIters=max_iters, confidence=confidence),
                       "homography")

@@ -26,8 +26,8 @@ from .config import merge_conf
 from .device import resolve_device
 from .errors import ConfigError
 from .fusion import AreaFusion, FusionResult
-from .geometry import (Pose, check_intrinsics, estimate_fundamental, estimate_pose,
-                       scale_intrinsics)
+from .geometry import (Pose, check_estimator, check_intrinsics, estimate_fundamental,
+                       estimate_pose, scale_intrinsics)
 from .image_io import check_image, longer_side_scale, resize_longer
 from .point_matchers import Matches, available_matchers, get_matcher
 from .segmentation import get_segmenter
@@ -42,8 +42,9 @@ class MatchResult:
     """What one image pair gives.
 
     ``matches``: the fused matches, pixels of the images as given.  ``areas``: one
-    record per area pair (boxes, match count, kept, mean Sampson distance); empty
-    for ``area="none"``.  ``pose``: R, t (X1 = R X0 + t, |t| = 1) and the inlier
+    record per point-matched area pair (boxes, match count, kept, mean Sampson distance);
+    empty for ``area="none"``.  ``area_pairs``: every pair the area matcher proposed
+    (``AreaMatch``, boxes and score), of which the fusion point-matched ``areas``.  ``pose``: R, t (X1 = R X0 + t, |t| = 1) and the inlier
     mask when K0 and K1 are given, else None; ``F``: the fundamental matrix when K
     is missing, ``F_inliers`` its MAGSAC++ inlier mask over ``matches``.  ``fallback_used``: no area pair was kept and the whole-image
     matches were returned.  ``timings``: seconds per stage; ``cache_hits``: per
@@ -57,6 +58,7 @@ class MatchResult:
     F_inliers: np.ndarray | None = None
     fallback_used: bool = False
     n_area_pairs: int = 0
+    area_pairs: tuple = ()
     timings: Mapping[str, float] = field(default_factory=dict)
     cache_hits: Mapping[str, bool] = field(default_factory=dict)
     settings: Mapping[str, Any] = field(default_factory=dict)
@@ -83,6 +85,7 @@ class Pipeline:
         "matcher": "xfeat_star",  # choice: the best plain matcher of docs/results.md on CPU
         "segmenter": "mobilesam",  # SPEC 8: the only segmenter whose weights a package ships
         "size": 640,              # paper: 480 ("small") or 640 ("large"); choice: 640, the eval default
+        "estimator": "opencv",    # SPEC 7: MAGSAC++; "poselib" (LO-RANSAC) on request
     }
 
     def __init__(self, conf: Mapping[str, Any] | None = None, device="auto",
@@ -165,9 +168,16 @@ class Pipeline:
               max_matches: int | None = None, matcher_conf: Mapping[str, Any] | None = None,
               area_conf: Mapping[str, Any] | None = None,
               fusion_conf: Mapping[str, Any] | None = None,
-              segmenter: str | None = None, segmenter_conf: Mapping[str, Any] | None = None
+              segmenter: str | None = None, segmenter_conf: Mapping[str, Any] | None = None,
+              estimator: str | None = None, estimator_threshold: float | None = None
               ) -> MatchResult:
+        """Match one pair.  ``estimator``: ``"opencv"`` (MAGSAC++) or ``"poselib"``
+        (LO-RANSAC) for the pose or F; ``estimator_threshold``: its inlier threshold in
+        pixels at ``size`` for E, full-image pixels for F (None: the estimator's default,
+        :data:`a2pm.geometry.DEFAULT_THRESHOLDS`)."""
         area = self.conf["area"] if area is None else area
+        estimator = self.conf["estimator"] if estimator is None else estimator
+        check_estimator(estimator, estimator_threshold)
         matcher_name = self.conf["matcher"] if matcher is None else matcher
         size = self.conf["size"] if size is None else size
         if area not in available_area_matchers():
@@ -211,14 +221,18 @@ class Pipeline:
         pose, F, F_inliers = None, None, None
         with timer("pose"):
             if K0 is not None:
-                pose = pose_at_size(matches, image0.shape, image1.shape, K0, K1, size)
+                pose = pose_at_size(matches, image0.shape, image1.shape, K0, K1, size,
+                                    estimator, estimator_threshold)
             else:
-                F, F_inliers = estimate_fundamental(matches.points0, matches.points1)
+                F, F_inliers = estimate_fundamental(matches.points0, matches.points1,
+                                                    estimator_threshold, estimator=estimator)
         settings = {"area": area, "matcher": matcher_name, "size": size, "max_matches": max_matches,
-                    "matcher_conf": dict(pm.conf)}
+                    "matcher_conf": dict(pm.conf), "estimator": estimator,
+                    "estimator_threshold": estimator_threshold}
         return MatchResult(matches=matches, areas=tuple(records), pose=pose, F=F,
                            F_inliers=None if F is None else np.asarray(F_inliers, dtype=bool),
-                           fallback_used=fallback, n_area_pairs=n_pairs, timings=dict(timer.timings),
+                           fallback_used=fallback, n_area_pairs=n_pairs,
+                           area_pairs=tuple(pairs) if area != "none" else (), timings=dict(timer.timings),
                            cache_hits=hits, settings=settings)
 
 
@@ -230,13 +244,15 @@ def match_whole(pm, image0: np.ndarray, image1: np.ndarray, size: int) -> Matche
     return m.transformed(scale0=1 / s0, offset0=0.5 / s0 - 0.5, scale1=1 / s1, offset1=0.5 / s1 - 0.5)
 
 
-def pose_at_size(matches: Matches, shape0, shape1, K0, K1, size: int) -> Pose | None:
+def pose_at_size(matches: Matches, shape0, shape1, K0, K1, size: int, estimator: str = "opencv",
+                 threshold_px: float | None = None) -> Pose | None:
     """The pose protocol: matches and K brought to the frame whose longer side is ``size``,
-    so that MAGSAC's 0.5 px threshold is in pixels of the point matcher's resolution."""
+    so that the estimator's threshold is in pixels of the point matcher's resolution."""
     s0, s1 = longer_side_scale(shape0, size), longer_side_scale(shape1, size)
     p0 = (matches.points0 + 0.5) * s0 - 0.5
     p1 = (matches.points1 + 0.5) * s1 - 0.5
-    return estimate_pose(p0, p1, scale_intrinsics(K0, s0), scale_intrinsics(K1, s1))
+    return estimate_pose(p0, p1, scale_intrinsics(K0, s0), scale_intrinsics(K1, s1),
+                         threshold_px, estimator=estimator)
 
 
 def match(image0: np.ndarray, image1: np.ndarray, area: str = "dmesa", matcher: str = "xfeat_star",

@@ -10,6 +10,7 @@ import tempfile
 from pathlib import Path
 
 from ..errors import ConfigError
+from ..geometry import ESTIMATORS
 from ..point_matchers import available_matchers, get_matcher
 from .datasets import find_sets
 from .report import pairs_table, summary_table
@@ -49,7 +50,7 @@ def _matcher_conf(args) -> dict:
 
 
 def cmd_eval(args) -> int:
-    check_eval_args(args.area, args.size)
+    check_eval_args(args.area, args.size, args.estimator, args.estimator_threshold)
     sets = find_sets(args.data)          # validates every manifest before any work
     if args.json:
         out = Path(args.json)
@@ -58,7 +59,9 @@ def cmd_eval(args) -> int:
     matcher = get_matcher(args.matcher, _matcher_conf(args), device=args.device)
     pipeline = _pipeline(args) if args.area != "none" else None
     results = [evaluate_set(s, matcher, size=args.size, area=args.area,
-                            progress=not args.no_progress, pipeline=pipeline) for s in sets]
+                            progress=not args.no_progress, pipeline=pipeline,
+                            estimator=args.estimator, estimator_threshold=args.estimator_threshold)
+               for s in sets]
     md = args.markdown
     for r in results:
         print(f"\n{'## ' if md else ''}{Path(r['data']).name} ({r['kind']}, {r['n_pairs']} pairs)\n")
@@ -83,7 +86,7 @@ def cmd_results(args) -> int:
     areas = args.area or ["none"]
     for size in sizes:
         for area in areas:
-            check_eval_args(area, size)
+            check_eval_args(area, size, args.estimator, args.estimator_threshold)
     if args.saved_only and not args.runs_dir:
         raise ConfigError("--saved-only needs --runs-dir", field="saved_only")
     matchers = args.matchers or available_matchers()
@@ -91,7 +94,10 @@ def cmd_results(args) -> int:
     built = [get_matcher(m, device=args.device) for m in matchers]
     pipeline = _pipeline(args) if areas != ["none"] else None
     def run(s, m, size, area):
-        saved = Path(args.runs_dir) / f"{s.name}__{m.name}__{area}__{size}.json" \
+        suffix = "" if args.estimator == "opencv" and args.estimator_threshold is None else \
+            f"__{args.estimator}" + ("" if args.estimator_threshold is None
+                                     else f"{args.estimator_threshold:g}")
+        saved = Path(args.runs_dir) / f"{s.name}__{m.name}__{area}__{size}{suffix}.json" \
             if args.runs_dir else None
         if saved is not None and saved.is_file():  # a finished run of an earlier invocation
             return json.loads(saved.read_text())
@@ -99,7 +105,8 @@ def cmd_results(args) -> int:
             skipped.append(f"{s.name} {area}+{m.name}@{size}")
             return None
         result = evaluate_set(s, m, size=size, area=area, progress=not args.no_progress,
-                              pipeline=pipeline)
+                              pipeline=pipeline, estimator=args.estimator,
+                              estimator_threshold=args.estimator_threshold)
         if saved is not None:
             write_json_atomic(saved, result)
         return result
@@ -124,6 +131,7 @@ def register(commands, bench) -> None:
     p.add_argument("--max-keypoints", type=positive_int, default=None,
                    help="override the matcher's keypoint budget")
     p.add_argument("--device", default="auto", help="auto (GPU when present), cpu or cuda[:N]")
+    _estimator_args(p)
     p.add_argument("--json", metavar="OUT", help="write the result document here (strict JSON)")
     p.add_argument("--markdown", action="store_true", help="print Markdown tables")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -137,6 +145,7 @@ def register(commands, bench) -> None:
     r.add_argument("--size", type=positive_int, nargs="+", help="sizes (default 640)")
     r.add_argument("--area", nargs="+", choices=AREA_METHODS, help="area methods (default none)")
     r.add_argument("--device", default="auto")
+    _estimator_args(r)
     r.add_argument("--no-progress", action="store_true")
     r.add_argument("--runs-dir", metavar="DIR",
                    help="keep each run's JSON here; a run whose JSON is already there is not redone "
@@ -145,6 +154,25 @@ def register(commands, bench) -> None:
                    help="with --runs-dir: render only the runs saved there, list the others as not run")
     _cache_args(r)
     r.set_defaults(func=cmd_results)
+
+
+def _estimator_args(p) -> None:
+    p.add_argument("--estimator", default="opencv", choices=ESTIMATORS,
+                   help="robust estimator of E / F / H: opencv (MAGSAC++, default) or poselib "
+                        "(LO-RANSAC)")
+    p.add_argument("--estimator-threshold", type=positive_float, default=None, metavar="PX",
+                   help="its inlier threshold in pixels at --size (default: the estimator's own, "
+                        "0.5 px for opencv's E, 1 px for poselib's)")
+
+
+def positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a positive number, got {text!r}") from None
+    if not 0 < value < float("inf"):
+        raise argparse.ArgumentTypeError(f"must be a positive number, got {value}")
+    return value
 
 
 def _cache_args(p) -> None:

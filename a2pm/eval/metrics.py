@@ -17,6 +17,7 @@ import numpy as np
 from ..geometry import (estimate_fundamental, estimate_homography, estimate_pose, pose_auc,
                         pose_error_deg, scale_intrinsics, symmetric_epipolar_distance)
 from ..point_matchers import Matches
+from .area_truth import AreaTruth, box_grid
 from .datasets import Pair
 
 __all__ = ["pair_metrics", "summarize", "area_metrics", "area_summary", "MMA_THRESHOLDS", "AUC_THRESHOLDS"]
@@ -37,24 +38,26 @@ def _resized(matches: Matches, s0, s1) -> tuple[np.ndarray, np.ndarray]:
             matches.points1 * S1[[0, 1], [0, 1]] + S1[:2, 2])
 
 
-def _pose(pair: Pair, matches: Matches, s0, s1) -> dict:
+def _pose(pair: Pair, matches: Matches, s0, s1, est: dict) -> dict:
     p0, p1 = _resized(matches, s0, s1)
-    pose = estimate_pose(p0, p1, scale_intrinsics(pair.K0, s0), scale_intrinsics(pair.K1, s1))
+    pose = estimate_pose(p0, p1, scale_intrinsics(pair.K0, s0), scale_intrinsics(pair.K1, s1),
+                         **est)
     err_R, err_t = pose_error_deg(pose, pair.T_0to1)
     return {"err_R": err_R, "err_t": err_t, "err_pose": max(err_R, err_t),
             "n_inliers": 0 if pose is None else pose.n_inliers, "failed": pose is None}
 
 
-def _rectified(pair: Pair, matches: Matches, s0, s1) -> dict:
-    out = _pose(pair, matches, s0, s1)
+def _rectified(pair: Pair, matches: Matches, s0, s1, est: dict) -> dict:
+    out = _pose(pair, matches, s0, s1, est)
     dy = np.abs(matches.points0[:, 1] - matches.points1[:, 1])
     out["share_dy_lt1"] = float(np.mean(dy < 1.0)) if len(dy) else 0.0
     return out
 
 
-def _homography(pair: Pair, matches: Matches, s0, s1, image0_size) -> dict:
+def _homography(pair: Pair, matches: Matches, s0, s1, image0_size, est: dict) -> dict:
     p0, p1 = _resized(matches, s0, s1)
-    H, _ = estimate_homography(p0, p1, H_THRESHOLD_PX)
+    H, _ = estimate_homography(p0, p1, est["threshold_px"] or H_THRESHOLD_PX,
+                               estimator=est["estimator"])
     if H is not None:
         H = np.linalg.inv(_resize_matrix(s1)) @ H @ _resize_matrix(s0)
     out = {"failed": H is None}
@@ -76,9 +79,10 @@ def _homography(pair: Pair, matches: Matches, s0, s1, image0_size) -> dict:
     return out
 
 
-def _fundamental(pair: Pair, matches: Matches, s0, s1) -> dict:
+def _fundamental(pair: Pair, matches: Matches, s0, s1, est: dict) -> dict:
     p0, p1 = _resized(matches, s0, s1)
-    F, _ = estimate_fundamental(p0, p1, F_THRESHOLD_PX)
+    F, _ = estimate_fundamental(p0, p1, est["threshold_px"] or F_THRESHOLD_PX,
+                                estimator=est["estimator"])
     if F is None:
         return {"epi_px": math.inf, "failed": True}
     F = _resize_matrix(s1).T @ F @ _resize_matrix(s0)
@@ -114,18 +118,22 @@ def _mma(pair: Pair, matches: Matches, depth0: np.ndarray) -> dict:
             for t in MMA_THRESHOLDS}
 
 
-def pair_metrics(pair: Pair, matches: Matches, s0, s1, image0_size, depth0=None) -> dict:
-    """The metrics of one pair, by its kind (see the module docstring for the frames)."""
+def pair_metrics(pair: Pair, matches: Matches, s0, s1, image0_size, depth0=None,
+                 estimator: str = "opencv", threshold_px: float | None = None) -> dict:
+    """The metrics of one pair, by its kind (see the module docstring for the frames).
+    ``estimator`` / ``threshold_px``: the robust estimator of the model (``a2pm.geometry``;
+    threshold None: the estimator's default for E, 3 px for H, 1 px for F)."""
+    est = {"estimator": estimator, "threshold_px": threshold_px}
     if pair.kind == "pose":
-        out = _pose(pair, matches, s0, s1)
+        out = _pose(pair, matches, s0, s1, est)
         if depth0 is not None:
             out.update(_mma(pair, matches, depth0))
     elif pair.kind == "rectified":
-        out = _rectified(pair, matches, s0, s1)
+        out = _rectified(pair, matches, s0, s1, est)
     elif pair.kind == "homography":
-        out = _homography(pair, matches, s0, s1, image0_size)
+        out = _homography(pair, matches, s0, s1, image0_size, est)
     else:
-        out = _fundamental(pair, matches, s0, s1)
+        out = _fundamental(pair, matches, s0, s1, est)
     return out
 
 
@@ -194,19 +202,13 @@ def box_iou(a, b) -> float:
     return inter / union if union > 0 else 0.0
 
 
-def _box_grid(box, step: float = 4.0) -> np.ndarray:
-    xs = np.arange(box[0] + 0.5 * step, box[2], step)
-    ys = np.arange(box[1] + 0.5 * step, box[3], step)
-    return np.stack(np.meshgrid(xs, ys), axis=-1).reshape(-1, 2)
-
-
 def _reprojected_box(pair: Pair, box0, shape1, depth0) -> tuple | None:
     """box0 carried into image 1 by the ground truth, clipped to image 1; None if unknown."""
     h1, w1 = shape1[:2]
     if pair.kind == "homography":
-        pts = cv2.perspectiveTransform(_box_grid(box0, 8.0)[None], pair.H_0to1)[0]
+        pts = cv2.perspectiveTransform(box_grid(box0, 8.0)[None], pair.H_0to1)[0]
     elif depth0 is not None:
-        grid = _box_grid(box0)
+        grid = box_grid(box0, 4.0)
         pts = project_with_depth(pair, grid, depth0)
         if np.isfinite(pts).all(axis=1).sum() < 0.3 * len(grid):
             return None  # too little depth inside the area to say where it goes
@@ -231,8 +233,13 @@ def _coverage(boxes, shape, cells: int = 160) -> float:
     return float(mask.mean())
 
 
-def area_metrics(pair: Pair, areas, shape0, shape1, depth0=None) -> dict:
-    """AOR of each area pair where the ground truth allows, and ACR of the pair (percent)."""
+def area_metrics(pair: Pair, areas, shape0, shape1, depth0=None, proposals=None,
+                 fallback: bool | None = None, truth: AreaTruth | None = None) -> dict:
+    """AOR of each point-matched area pair where the ground truth allows, ACR of the pair
+    (percent), and the stage diagnostics: which proposals (``proposals``: every area pair
+    the area matcher returned; default ``areas``) and which GAM-kept pairs are right
+    (:mod:`a2pm.eval.area_truth`), the matches of each point-matched pair, GAM's status
+    counts and whether the whole-image fallback was used."""
     boxes0 = [a.box0 for a in areas]
     boxes1 = [a.box1 for a in areas]
     out = {"n_areas": len(areas), "n_areas_kept": sum(bool(getattr(a, "kept", True)) for a in areas),
@@ -244,15 +251,46 @@ def area_metrics(pair: Pair, areas, shape0, shape1, depth0=None) -> dict:
             if projected is not None:
                 aor.append(box_iou(projected, b1))
         out["aor"] = aor
+    truth = truth if truth is not None else AreaTruth.load(pair, shape0, shape1, depth0)
+    proposals = list(areas if proposals is None else proposals)
+    out["n_proposals"] = len(proposals)
+    out["right"] = [truth.is_right(a.box0, a.box1) for a in proposals]
+    out["kept_right"] = [truth.is_right(a.box0, a.box1) for a in areas if getattr(a, "kept", False)]
+    statuses = [a.status for a in areas if getattr(a, "status", None) is not None]
+    out["gam_status"] = {s: statuses.count(s) for s in sorted(set(statuses))}
+    out["area_matches"] = [int(a.n_matches) for a in areas
+                           if getattr(a, "status", "invalid_box") != "invalid_box"]
+    out["fallback"] = bool(fallback) if fallback is not None else out["n_areas_kept"] == 0
     return out
 
 
+def _share(values: list) -> float | None:
+    judged = [v for v in values if v is not None]
+    return float(np.mean(judged)) if judged else None
+
+
 def area_summary(rows: list[dict]) -> dict:
-    """Means over a set: AOR and AMP@0.6 over all judged area pairs, ACR over image pairs."""
+    """Means over a set: AOR and AMP@0.6 over all judged area pairs, ACR over image pairs;
+    ``area_precision`` (share of the judged proposals that are right), ``kept_precision``
+    (the same over GAM-kept pairs), ``fallback_share`` (share of pairs answered with the
+    whole-image matches), ``matches_per_area`` (median over point-matched area pairs) and
+    ``gam_status`` (area pairs by GAM status, summed)."""
     out = {"acr": float(np.mean([r["acr"] for r in rows])),
            "areas_per_pair": float(np.mean([r["n_areas"] for r in rows]))}
     aor = [v for r in rows for v in r.get("aor", [])]
     if any("aor" in r for r in rows):
         out["aor"] = 100.0 * float(np.mean(aor)) if aor else 0.0
         out["amp60"] = 100.0 * float(np.mean([v > AMP_THRESHOLD for v in aor])) if aor else 0.0
+    if rows and "right" in rows[0]:
+        out["proposals_per_pair"] = float(np.mean([r["n_proposals"] for r in rows]))
+        out["area_precision"] = _share([v for r in rows for v in r["right"]])
+        out["kept_precision"] = _share([v for r in rows for v in r["kept_right"]])
+        out["fallback_share"] = float(np.mean([bool(r["fallback"]) for r in rows]))
+        per_area = [v for r in rows for v in r["area_matches"]]
+        out["matches_per_area"] = float(np.median(per_area)) if per_area else 0.0
+        status: dict[str, int] = {}
+        for r in rows:
+            for k, v in r["gam_status"].items():
+                status[k] = status.get(k, 0) + int(v)
+        out["gam_status"] = dict(sorted(status.items()))
     return out

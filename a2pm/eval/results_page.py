@@ -50,11 +50,12 @@ _HEADLINE = {"pose": ("auc10", "AUC@10", True), "rectified": ("auc10", "AUC@10",
 
 def _versus_plain_table(results: list[dict]) -> str:
     """Each area method against plain matching with the same matcher and size, every set."""
-    plain = {(Path(r["data"]).name, r["matcher"], r["size"]): r for r in results
-             if r["area"] == "none"}
+    def run_key(r):
+        return Path(r["data"]).name, r["matcher"], r["size"], r.get("estimator", "opencv")
+    plain = {run_key(r): r for r in results if r["area"] == "none"}
     rows = []
     for r in results:
-        base = plain.get((Path(r["data"]).name, r["matcher"], r["size"]))
+        base = plain.get(run_key(r))
         if r["area"] == "none" or base is None:
             continue
         key, label, higher = _HEADLINE[r["kind"]]
@@ -66,7 +67,8 @@ def _versus_plain_table(results: list[dict]) -> str:
             verdict = "same"
         else:
             verdict = "better" if (delta > 0 if higher else delta < 0) else "worse"
-        rows.append([Path(r["data"]).name, r["matcher"], r["size"], r["area"], label, a, b, delta,
+        rows.append([Path(r["data"]).name, r["matcher"], r["size"],
+                     r["area"] + ("" if run_key(r)[3] == "opencv" else f" ({run_key(r)[3]})"), label, a, b, delta,
                      verdict,
                      r["seconds_per_pair"] / base["seconds_per_pair"]])
     if not rows:
@@ -79,6 +81,23 @@ def _versus_plain_table(results: list[dict]) -> str:
         tally.append(f"`{area}`: {verdicts.count('better')} better, {verdicts.count('worse')} "
                      f"worse, {verdicts.count('same')} the same of {len(verdicts)}")
     return format_table(headers, rows, True) + "\n\n" + "; ".join(tally) + "."
+
+
+def _diagnostics_table(results: list[dict]) -> str:
+    """Per area run: what each stage did, judged against the ground truth (a2pm.eval.area_truth)."""
+    runs = [r for r in results if r["area"] != "none" and "fallback_share" in r["summary"]]
+    if not runs:
+        return ""
+    headers = ["set", "matcher", "size", "area", "proposals/pair", "area precision",
+               "kept precision", "fallback share", "matches/area", "GAM status"]
+    rows = []
+    for r in runs:
+        s = r["summary"]
+        status = ", ".join(f"{k} {v}" for k, v in s.get("gam_status", {}).items()) or "-"
+        rows.append([Path(r["data"]).name, r["matcher"], r["size"], r["area"],
+                     s.get("proposals_per_pair"), s.get("area_precision"), s.get("kept_precision"),
+                     s.get("fallback_share"), s.get("matches_per_area"), status])
+    return format_table(headers, rows, True)
 
 
 def render_results_page(results: list[dict], command: str, not_run: list[str] = ()) -> str:
@@ -109,6 +128,17 @@ def render_results_page(results: list[dict], command: str, not_run: list[str] = 
                   "The same matcher at the same size, alone (`none`) and inside matched areas; "
                   "pose sets by AUC@10 (higher is better), homography and fundamental sets by "
                   "their median pixel error (lower is better).", "", versus, ""]
+    diagnostics = _diagnostics_table(results)
+    if diagnostics:
+        lines += ["## What each stage did", "",
+                  "Per area run: area pairs proposed per image pair; `area precision`, the share "
+                  "of the proposals whose boxes show the same part of the scene (both boxes' "
+                  "grid points carried by depth, a homography or the true epipolar lines into "
+                  "the other box, at least half of them each way: `a2pm/eval/area_truth.py`); "
+                  "`kept precision`, the same over the pairs GAM kept; `fallback share`, the "
+                  "image pairs answered with the whole-image matches alone; `matches/area`, the "
+                  "median match count of a point-matched area pair; GAM's verdicts, summed.",
+                  "", diagnostics, ""]
     for data, rs in by_set.items():
         name = Path(data).name
         lines += [f"## {name} ({rs[0]['kind']}, {rs[0]['n_pairs']} pairs)", "",

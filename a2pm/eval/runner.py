@@ -16,6 +16,7 @@ import numpy as np
 from tqdm import tqdm
 
 from ..errors import ConfigError, DataError, InputError
+from ..geometry import check_estimator
 from ..image_io import longer_side_scale, read_image
 from ..point_matchers import PointMatcher
 from .datasets import EvalSet, Pair
@@ -27,7 +28,9 @@ __all__ = ["AREA_METHODS", "evaluate_set", "json_safe"]
 AREA_METHODS = ("none", "dmesa", "mesa")
 
 
-def check_eval_args(area: str, size: int) -> None:
+def check_eval_args(area: str, size: int, estimator: str = "opencv",
+                    estimator_threshold: float | None = None) -> None:
+    check_estimator(estimator, estimator_threshold)
     if area not in AREA_METHODS:
         raise ConfigError(f"unknown area method '{area}'; allowed: {', '.join(AREA_METHODS)}",
                           field="area")
@@ -65,7 +68,8 @@ def json_safe(value):
 
 
 def evaluate_set(evalset: EvalSet, matcher: PointMatcher, size: int = 640, area: str = "none",
-                 progress: bool = True, pipeline=None) -> dict:
+                 progress: bool = True, pipeline=None, estimator: str = "opencv",
+                 estimator_threshold: float | None = None) -> dict:
     """Evaluate ``matcher`` (alone, or inside ``area`` pairs) on every pair of ``evalset``.
 
     ``pipeline``: the :class:`a2pm.pipeline.Pipeline` to run area methods with (its
@@ -73,8 +77,10 @@ def evaluate_set(evalset: EvalSet, matcher: PointMatcher, size: int = 640, area:
     ``seconds`` per pair: models warm; for area methods the two segmentations are
     computed (or fetched from the cache) before the clock starts, with the area
     matcher's per-image products (:meth:`a2pm.pipeline.Pipeline.prepare`).
+    ``estimator`` / ``estimator_threshold``: the robust estimator of the judged model
+    (:mod:`a2pm.geometry`), the same for plain and A2PM matches.
     """
-    check_eval_args(area, size)
+    check_eval_args(area, size, estimator, estimator_threshold)
     from ..pipeline import Pipeline, match_whole  # the pipeline imports every model
 
     if area != "none" and pipeline is None:
@@ -82,10 +88,9 @@ def evaluate_set(evalset: EvalSet, matcher: PointMatcher, size: int = 640, area:
 
     def run(image0, image1):
         if area == "none":
-            return match_whole(matcher, image0, image1, size), ()
-        result = pipeline.match(image0, image1, area=area, matcher=matcher.name, size=size,
-                                matcher_conf=dict(matcher.conf))
-        return result.matches, result.areas
+            return match_whole(matcher, image0, image1, size)
+        return pipeline.match(image0, image1, area=area, matcher=matcher.name, size=size,
+                              matcher_conf=dict(matcher.conf))
 
     rows = []
     warmed = False
@@ -100,14 +105,17 @@ def evaluate_set(evalset: EvalSet, matcher: PointMatcher, size: int = 640, area:
             pipeline.prepare(image0, area)  # before the clock starts, as for a service that
             pipeline.prepare(image1, area)  # saw the images before: they cost once per image
         t0 = time.perf_counter()
-        matches, areas = run(image0, image1)
+        result = run(image0, image1)
         seconds = time.perf_counter() - t0
+        matches = result if area == "none" else result.matches
         s0, s1 = longer_side_scale(image0.shape, size), longer_side_scale(image1.shape, size)
         depth0 = _load_depth(pair)
         row = {"id": pair.id, "source": pair.source, "n_matches": len(matches), "seconds": seconds}
-        row.update(pair_metrics(pair, matches, s0, s1, image0.shape[1::-1], depth0))
+        row.update(pair_metrics(pair, matches, s0, s1, image0.shape[1::-1], depth0,
+                                estimator, estimator_threshold))
         if area != "none":
-            row.update(area_metrics(pair, areas, image0.shape, image1.shape, depth0))
+            row.update(area_metrics(pair, result.areas, image0.shape, image1.shape, depth0,
+                                    proposals=result.area_pairs, fallback=result.fallback_used))
         rows.append(row)
     bar.close()
     return {
@@ -116,6 +124,8 @@ def evaluate_set(evalset: EvalSet, matcher: PointMatcher, size: int = 640, area:
         "matcher": matcher.name,
         "area": area,
         "size": size,
+        "estimator": estimator,
+        "estimator_threshold": estimator_threshold,
         "n_pairs": len(rows),
         "seconds_per_pair": float(np.mean([r["seconds"] for r in rows])),
         "summary": summarize(evalset.kind, rows, evalset.has_depth),

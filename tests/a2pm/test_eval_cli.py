@@ -11,7 +11,8 @@ import pytest
 from a2pm.eval import find_sets, json_safe
 from a2pm.errors import DataError
 
-TOP_KEYS = {"data", "kind", "matcher", "area", "size", "n_pairs", "seconds_per_pair", "summary", "pairs"}
+TOP_KEYS = {"data", "kind", "matcher", "area", "size", "estimator", "estimator_threshold", "n_pairs",
+            "seconds_per_pair", "summary", "pairs"}
 
 
 def subset(data_dir: Path, name: str, ids: list[str], dest: Path) -> Path:
@@ -195,3 +196,19 @@ def test_bench_match_mesa_reports_mesa_against_dmesa_and_the_pruning(data_dir, t
     assert out["similarity_evaluations"] < out["similarity_evaluations_unpruned"]
     assert out["similarity_pruned"] > 0 and out["mesa_areas_per_pair"] >= 1
     assert json.loads(json.dumps(out))["n_pairs"] == 1
+
+
+def test_eval_with_the_poselib_estimator_end_to_end(data_dir, tmp_path):
+    s = subset(data_dir, "kitti00", ["kitti00_0_1", "kitti00_2_3"], tmp_path / "k")
+    out = tmp_path / "out.json"
+    r = run_cli("eval", "--data", str(s), "--matcher", "xfeat", "--estimator", "poselib",
+                "--estimator-threshold", "1.5", "--json", str(out))
+    assert r.returncode == 0, r.stderr
+    doc = strict_load(out)
+    assert set(doc) == TOP_KEYS
+    assert doc["estimator"] == "poselib" and doc["estimator_threshold"] == 1.5
+    assert all(p["err_pose"] < 10 and p["n_inliers"] > 20 for p in doc["pairs"])
+    for bad in (["--estimator", "ransac"], ["--estimator-threshold", "0"],
+                ["--estimator-threshold", "abc"]):
+        r = run_cli("eval", "--data", str(s), "--matcher", "xfeat", *bad)
+        assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1, r.stderr

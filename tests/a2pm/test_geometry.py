@@ -156,3 +156,39 @@ def test_a_usac_assertion_falls_back_to_ransac(monkeypatch):
 
     monkeypatch.setattr(geometry.cv2, "findFundamentalMat", always_fails)
     assert geometry.estimate_fundamental(p0, p1) == (None, None)
+
+
+@pytest.mark.parametrize("estimator", ["opencv", "poselib"])
+def test_both_estimators_recover_pose_f_and_h_through_outliers(estimator):
+    R, t = rotation((0, 1, 0), 8), np.array([1.0, 0.1, 0.1])
+    p0, p1 = synthetic_scene(R, t, n=400, seed=1)
+    rng = np.random.default_rng(2)
+    p1 = p1 + rng.normal(0, 0.3, p1.shape)
+    p1[:100] = rng.uniform(0, 640, (100, 2))  # 25% outliers
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, t
+    pose = estimate_pose(p0, p1, K, K, estimator=estimator)
+    assert max(pose_error_deg(pose, T)) < 2.0
+    assert pose.inliers[:100].mean() < 0.2 and pose.inliers[100:].mean() > 0.8
+    assert np.isclose(np.linalg.norm(pose.t), 1.0) and pose.t @ (t / np.linalg.norm(t)) > 0.99
+    F, inl = estimate_fundamental(p0, p1, estimator=estimator)
+    assert inl[:100].mean() < 0.2 and inl[100:].mean() > 0.8
+    assert np.median(sampson_distance(F, p0[100:], p1[100:])) < 1.0
+    H_true = np.array([[1.1, 0.05, 10], [-0.03, 0.95, 5], [1e-4, 2e-5, 1.0]])
+    q0 = np.random.default_rng(3).uniform(0, 600, (100, 2))
+    q1h = np.column_stack([q0, np.ones(100)]) @ H_true.T
+    H, _ = estimate_homography(q0, q1h[:, :2] / q1h[:, 2:], estimator=estimator)
+    assert np.allclose(H / H[2, 2], H_true, atol=1e-3)
+    assert estimate_pose(p0[:4], p1[:4], K, K, estimator=estimator) is None
+
+
+def test_estimator_settings_are_checked():
+    from a2pm.errors import ConfigError
+    p0, p1 = synthetic_scene(rotation((0, 1, 0), 8), np.array([1.0, 0, 0]))
+    with pytest.raises(ConfigError) as e:
+        estimate_pose(p0, p1, K, K, estimator="ransac")
+    assert e.value.field == "estimator" and "opencv, poselib" in e.value.message
+    for bad in (0, -1.0, float("nan"), True, "1"):
+        with pytest.raises(ConfigError) as e:
+            estimate_fundamental(p0, p1, bad, estimator="poselib")
+        assert e.value.field == "estimator_threshold"
