@@ -25,7 +25,7 @@ def _common(p, defaults) -> None:
     which.add_argument("--sequential", type=int, metavar="N",
                        help="each image (by sorted name) with the next N")
     p.add_argument("--preset", default="default", help="named settings: "
-                   "default, aliked, dmesa, dmesa-aliked, fast (a2pm.sfm.presets)")
+                   "default, xfeat, dmesa, dmesa-xfeat, fast (a2pm.sfm.presets)")
     p.add_argument("--area", help=f"area method: none, dmesa, mesa (default {defaults['area']})")
     p.add_argument("--matcher", help=f"point matcher (default {defaults['matcher']})")
     p.add_argument("--size", type=int, help=f"matching size, longer side (default {defaults['size']})")

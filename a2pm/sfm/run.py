@@ -28,10 +28,14 @@ __all__ = ["default_conf", "presets", "resolve_conf", "match_pairs", "sfm"]
 log = logging.getLogger(__name__)
 
 default_conf = {
-    "area": "none",       # choice: plain matching registers all of fountain-P11 (docs/sfm.md)
-    # choice, measured on fountain-P11 (docs/sfm.md): as accurate as ALIKED+LightGlue there,
-    # and faster on a CPU
-    "matcher": "xfeat_lighterglue",
+    # choice: plain matching registers all of fountain-P11 as DMESA does, in half the time
+    # (docs/sfm.md); area="dmesa" is a preset
+    "area": "none",
+    # choice, measured on fountain-P11 (docs/sfm.md): ALIKED+LightGlue is better than
+    # XFeat+LighterGlue on every accuracy column (position error 2.7 vs 4.3 mm, reprojection
+    # error 0.39 vs 0.74 px, tracks 5.8 vs 4.0 long) in the same time; the pipeline's XFeat*
+    # has no per-image keypoints to chain into tracks
+    "matcher": "aliked_lightglue",
     "size": 1024,         # choice: the longer side SfM images are matched at (hloc: 1024-1600)
     # overrides of the point matcher's default_conf; choice, measured on fountain-P11 with
     # xfeat_lighterglue at 1024 (docs/sfm.md): 2048 keypoints instead of XFeat's 4096 give the
@@ -42,13 +46,13 @@ default_conf = {
     "mapping": {},        # see a2pm.sfm.reconstruction.default_conf
 }
 
-#: named presets (hloc style): ``conf="aliked"`` or ``--preset aliked``
+#: named presets (hloc style): ``conf="dmesa"`` or ``--preset dmesa``
 presets: dict[str, dict[str, Any]] = {
     "default": {},
-    "aliked": {"matcher": "aliked_lightglue"},
+    "xfeat": {"matcher": "xfeat_lighterglue"},
     "dmesa": {"area": "dmesa"},
-    "dmesa-aliked": {"area": "dmesa", "matcher": "aliked_lightglue"},
-    "fast": {"size": 640},
+    "dmesa-xfeat": {"area": "dmesa", "matcher": "xfeat_lighterglue"},
+    "fast": {"matcher": "xfeat_lighterglue", "size": 640},
 }
 
 

@@ -87,6 +87,28 @@ def test_one_to_one_keeps_the_best_match_per_keypoint():
     assert kept == {(0, 5), (1, 6), (2, 7), (3, 8)}
 
 
+def test_merge_joins_points_that_differ_between_pairs():
+    """B's points differ by 0.3 px (at the matching size) between its two pairs, as area crops
+    and XFeat* make them: on the grid they become one keypoint, so A-B-C chain up."""
+    from a2pm.sfm._io import PairRecord
+    from a2pm.sfm.merge import main as merge
+
+    rng = np.random.default_rng(0)
+    b = rng.uniform(10, 500, (50, 2)).round() + 0.1
+    ones = np.ones(50)
+    ab = PairRecord("A", "B", b + 5, b, ones, ones > 0)
+    bc = PairRecord("B", "C", b + 0.3 / 0.5, b - 7, ones, ones > 0)  # scale 0.5: 0.6 px full size
+    merged = merge({"grid_px": 1.0}, [ab, bc], {"A": 0.5, "B": 0.5, "C": 0.5})
+    assert len(merged.keypoints["B"]) == 50
+    m_ab, m_bc = merged.pairs[("A", "B")].matches, merged.pairs[("B", "C")].matches
+    assert set(m_ab[:, 1]) == set(m_bc[:, 0])  # every B keypoint in both pairs: tracks of 3
+    def rows(p):
+        return p[np.lexsort(p.T[::-1])]
+    assert np.allclose(rows(merged.keypoints["B"]), rows(b + 0.3))  # at the mean of the two
+    exact = merge({"grid_px": 0.0}, [ab, bc], {"A": 0.5, "B": 0.5, "C": 0.5})
+    assert len(exact.keypoints["B"]) == 100  # without the grid: two keypoints each, no tracks
+
+
 def test_chain_database_and_h5_read_back(chain):
     out, summary = chain
     db = pycolmap.Database.open(str(out / "database.db"))
@@ -277,4 +299,6 @@ def test_unknown_preset_and_setting():
         resolve_conf("fastest")
     with pytest.raises(ConfigError, match="unknown setting 'grid'"):
         resolve_conf({"grid": 2})
-    assert resolve_conf("aliked", size=640)["matcher"] == "aliked_lightglue"
+    assert resolve_conf(None)["matcher"] == "aliked_lightglue"
+    conf = resolve_conf("dmesa-xfeat", size=640)
+    assert (conf["area"], conf["matcher"], conf["size"]) == ("dmesa", "xfeat_lighterglue", 640)
