@@ -13,7 +13,7 @@ from ..config import merge_conf
 from ..device import resolve_device
 from ..image_io import check_image
 
-__all__ = ["Matches", "PointMatcher", "feature_tensor", "image_to_tensor"]
+__all__ = ["Matches", "PointMatcher", "feature_tensor", "image_to_tensor", "pad_to"]
 
 
 @dataclass(frozen=True)
@@ -93,6 +93,8 @@ class PointMatcher:
     default_conf: ClassVar[Mapping[str, Any]] = {}
     #: whether ``match_batch`` runs a batch through the network at once
     batched: ClassVar[bool] = False
+    #: the shortest side (px) the adapter's network takes; :meth:`match` pads shorter images
+    min_side: ClassVar[int] = 1
     #: bump when ``extract``'s output changes, so cached features of older code are not reused
     features_version: ClassVar[str] = "1"
 
@@ -109,19 +111,22 @@ class PointMatcher:
         return type(self).extract is not PointMatcher.extract
 
     def match(self, image0: np.ndarray, image1: np.ndarray) -> Matches:
-        """Match two uint8 images (HxW gray or HxWx3 RGB)."""
+        """Match two uint8 images (HxW gray or HxWx3 RGB), of any size from 1 x 1 up; an
+        image with a side under :attr:`min_side` is matched padded (:func:`pad_to`)."""
         image0 = check_image(image0, "image0")
         image1 = check_image(image1, "image1")
+        shape0, shape1 = image0.shape, image1.shape
         with torch.inference_mode():
             if self.per_image_features:
                 m = self.match_features(self.features(image0), self.features(image1))
             else:
-                m = self._match(image0, image1)
-            return m.inside(image0.shape, image1.shape)
+                m = self._match(pad_to(image0, self.min_side), pad_to(image1, self.min_side))
+            return m.inside(shape0, shape1)
 
     def features(self, image: np.ndarray) -> dict:
-        """``extract(image)``, from the cache when it holds this image's features."""
-        image = check_image(image, "image")
+        """``extract(image)``, from the cache when it holds this image's features (an image
+        with a side under :attr:`min_side` is extracted padded, :func:`pad_to`)."""
+        image = pad_to(check_image(image, "image"), self.min_side)
         if not self.cache.enabled:
             self.feature_stats["extractions"] += 1
             with torch.inference_mode():
@@ -171,6 +176,17 @@ def feature_tensor(feats: Mapping[str, np.ndarray], key: str, device) -> torch.T
     """One array of an ``extract`` output as a tensor on ``device`` (a copy: cached arrays
     are read-only)."""
     return torch.tensor(np.asarray(feats[key]), device=device)
+
+
+def pad_to(image: np.ndarray, min_side: int) -> np.ndarray:
+    """``image`` with black rows and columns added at the bottom and right until each side
+    is at least ``min_side`` (pixel coordinates unchanged); ``image`` itself when it is."""
+    h, w = image.shape[:2]
+    if h >= min_side and w >= min_side:
+        return image
+    out = np.zeros((max(h, min_side), max(w, min_side)) + image.shape[2:], dtype=image.dtype)
+    out[:h, :w] = image
+    return out
 
 
 def image_to_tensor(image: np.ndarray, device: torch.device, gray: bool = False) -> torch.Tensor:
