@@ -7,6 +7,7 @@ store, the metrics, the body limit and the one error shape
 
 from __future__ import annotations
 
+import asyncio
 import logging
 import time
 from contextlib import asynccontextmanager
@@ -15,13 +16,14 @@ from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.formparsers import MultiPartException
 
 from a2pm import __version__
 from a2pm.errors import A2PMError
 
 from .errors import ServiceError, error_body, from_library
 from .images import ImageStore
-from .limits import BodyLimit
+from .limits import Admission, BodyLimit
 from .metrics import Metrics
 from .pool import WorkerPool
 from .settings import Settings
@@ -68,6 +70,27 @@ class _RequestMetrics:
             self.metrics.observe_request(path, status["code"], time.perf_counter() - t0)
 
 
+#: the routes that run on a worker: admitted (or refused 503) before their body is read
+WORKER_ROUTES = ("/v1/match", "/match", "/v1/images")
+
+
+def _limits_text() -> str:
+    """The limits a client can hit, with their defaults (fixed text: openapi.json must not
+    depend on the environment it is generated in; GET /v1/info has the running values)."""
+    d = {name: f.default for name, f in Settings.model_fields.items()}
+    return (f"Limits (defaults; GET /v1/info answers the running service's): a request body of at "
+            f"most {d['max_body_bytes']} bytes and an image of at most {d['max_pixels']} pixels "
+            f"(413, the pixel count read from the file header before decoding); the options field "
+            f"at most {d['max_options_bytes']} bytes and {d['max_options_depth']} levels of nesting "
+            f"(422, field 'options'); options.size at most {d['max_size']} and options.max_keypoints at "
+            f"most {d['max_keypoints']} (422); a form of at most {d['max_form_files']} files and "
+            f"{d['max_form_fields']} other fields (400); the workers (default: one per core) plus a "
+            f"queue of {d['queue_size']} requests: past that 503 at once with Retry-After "
+            f"{d['retry_after_s']} s, before the body is read; a deadline of {d['deadline_s']:g} s "
+            f"per request, queue wait included (504; options.timeout_s may shorten it). Any "
+            f"image of at least 1x1 pixel is matched (possibly with no matches).")
+
+
 def create_app(settings: Settings | None = None, start_pool: bool = True) -> FastAPI:
     """The app; ``start_pool=False`` builds it without workers (OpenAPI generation)."""
     settings = settings or Settings()
@@ -76,6 +99,7 @@ def create_app(settings: Settings | None = None, start_pool: bool = True) -> Fas
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
+        app.state.decode_slots = asyncio.Semaphore(settings.decode_threads)
         if start_pool:
             pool.start()
         try:
@@ -91,8 +115,11 @@ def create_app(settings: Settings | None = None, start_pool: bool = True) -> Fas
                      "get area boxes, point matches and the relative pose. Coordinates are pixels of "
                      "the images as sent (EXIF orientation applied), x right, y down, the centre of "
                      "the top-left pixel at (0, 0). Every error body is "
-                     '{"error": {"code", "message", "field"}}.'),
+                     '{"error": {"code", "message", "field"}}. ' + _limits_text()),
         lifespan=lifespan,
+        # text fields are bounded by max_options_bytes (a 422 naming the field), not here
+        form_limits={"max_files": settings.max_form_files, "max_fields": settings.max_form_fields,
+                     "max_part_size": settings.max_body_bytes},
     )
     app.state.settings = settings
     app.state.pool = pool
@@ -124,7 +151,10 @@ def create_app(settings: Settings | None = None, start_pool: bool = True) -> Fas
         if isinstance(exc.__cause__, ServiceError):  # e.g. the body limit hit while parsing a form
             return await _service_error(request, exc.__cause__)
         code = _HTTP_CODES.get(exc.status_code, "http_error")
-        return JSONResponse(error_body(code, str(exc.detail)), status_code=exc.status_code,
+        detail = str(exc.detail)
+        if isinstance(exc.__cause__, MultiPartException):  # too many files or fields, a bad form
+            detail = f"the multipart form cannot be read: {exc.__cause__.message}"
+        return JSONResponse(error_body(code, detail), status_code=exc.status_code,
                             headers=getattr(exc, "headers", None))
 
     @app.exception_handler(Exception)
@@ -133,8 +163,20 @@ def create_app(settings: Settings | None = None, start_pool: bool = True) -> Fas
         return JSONResponse(error_body("internal_error", f"{type(exc).__name__}: {exc}"),
                             status_code=500)
 
+    def openapi() -> dict:
+        """FastAPI's document, plus the schema of the JSON in the options form field."""
+        if app.openapi_schema is None:
+            from .schemas import MatchOptions
+            doc = FastAPI.openapi(app)
+            doc.setdefault("components", {}).setdefault("schemas", {})["MatchOptions"] = \
+                MatchOptions.model_json_schema(ref_template="#/components/schemas/{model}")
+        return app.openapi_schema
+
+    app.openapi = openapi
+
     from .routes import router
     app.include_router(router)
+    app.add_middleware(Admission, pool=pool, paths=WORKER_ROUTES)
     app.add_middleware(BodyLimit, max_bytes=settings.max_body_bytes)
     app.add_middleware(_RequestMetrics, metrics=metrics)
     return app

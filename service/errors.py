@@ -71,8 +71,13 @@ class DeadlineExceeded(ServiceError):
     code, status = "deadline_exceeded", 504
 
 
+def _text(value: str | None) -> str | None:
+    """Encodable as UTF-8: a lone surrogate from a client's JSON escapes is written \\udxxx."""
+    return value if value is None else value.encode("utf-8", "backslashreplace").decode("utf-8")
+
+
 def error_body(code: str, message: str, field: str | None = None) -> dict:
-    return {"error": {"code": code, "message": message, "field": field}}
+    return {"error": {"code": code, "message": _text(message), "field": _text(field)}}
 
 
 def from_library(exc: A2PMError | dict) -> ServiceError:

@@ -1,21 +1,60 @@
-"""Request-body size limit (413) as a plain ASGI middleware.
+"""Request-body size limit (413) and admission (503) as plain ASGI middlewares.
 
 A declared ``Content-Length`` over the limit is answered at once, before any of
 the body is read; a body without one (chunked) is counted as it streams and cut
 off with :class:`BodyTooLarge` the moment it passes the limit.
+
+:class:`Admission` decides, from the request line alone, whether a request that
+needs a worker gets a place (:meth:`service.pool.WorkerPool.admit`): one that does
+not is answered 503 with ``Retry-After`` before its body (its images) is read or
+decoded; one that does holds its place until its answer is sent.
 """
 
 from __future__ import annotations
 
 import json
 
-from .errors import PayloadTooLarge, error_body
+from .errors import PayloadTooLarge, ServiceError, error_body
 
-__all__ = ["BodyLimit", "BodyTooLarge"]
+__all__ = ["Admission", "BodyLimit", "BodyTooLarge", "send_error"]
 
 
 class BodyTooLarge(PayloadTooLarge):
     pass
+
+
+async def send_error(send, err: ServiceError, headers: dict | None = None) -> None:
+    """Answer ``err`` in the one error shape, straight from a middleware."""
+    body = json.dumps(error_body(err.code, err.message, err.field)).encode()
+    extra = {**err.headers, **(headers or {})}
+    await send({"type": "http.response.start", "status": err.status,
+                "headers": [(b"content-type", b"application/json"),
+                            (b"content-length", str(len(body)).encode()),
+                            *((k.lower().encode(), str(v).encode()) for k, v in extra.items())]})
+    await send({"type": "http.response.body", "body": body})
+
+
+class Admission:
+    """Admit ``POST`` requests to ``paths`` (those that run on a worker) before their body is read.
+
+    ``pool.admit()`` answers None (admitted: ``scope["state"]["admitted"]`` is set, and the
+    place is given back when the app returns) or the error to send at once (503).
+    """
+
+    def __init__(self, app, pool, paths: tuple[str, ...]):
+        self.app, self.pool, self.paths = app, pool, frozenset(paths)
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http" or scope["method"] != "POST" or scope["path"] not in self.paths:
+            return await self.app(scope, receive, send)
+        refusal = self.pool.admit()
+        if refusal is not None:
+            return await send_error(send, refusal)
+        scope.setdefault("state", {})["admitted"] = True
+        try:
+            await self.app(scope, receive, send)
+        finally:
+            self.pool.release()
 
 
 class BodyLimit:
@@ -37,12 +76,7 @@ class BodyLimit:
                 except ValueError:
                     declared = None
         if declared is not None and declared > self.max_bytes:
-            body = json.dumps(error_body("payload_too_large", self._message())).encode()
-            await send({"type": "http.response.start", "status": 413,
-                        "headers": [(b"content-type", b"application/json"),
-                                    (b"content-length", str(len(body)).encode()),
-                                    (b"connection", b"close")]})
-            await send({"type": "http.response.body", "body": body})
+            await send_error(send, PayloadTooLarge(self._message()), {"connection": "close"})
             return
         seen = 0
 

@@ -3,7 +3,8 @@
 Each worker (:mod:`service.worker`) owns one duplex pipe; the pool hands a job to an
 idle worker and waits for its answer in a thread, so the event loop never blocks.
 Admission is bounded: at most ``workers + queue_size`` requests are admitted at
-once, the next one gets 503 with ``Retry-After`` immediately.  A request's
+once, the next one gets 503 with ``Retry-After`` immediately (:meth:`WorkerPool.admit`,
+called by :class:`service.limits.Admission` before a request's body is read).  A request's
 deadline covers its wait for a worker and the work itself (504 past it; a worker
 still busy with an abandoned job finishes it and comes back to the pool).  A
 worker that dies (a crash, ``kill -9``) fails only the job it was running (502)
@@ -242,17 +243,31 @@ class WorkerPool:
         self._give_back(w)
         return result
 
-    async def run(self, op: str, payload, deadline: float) -> dict:
-        """Run one job on a worker; returns the worker's result dict or raises a ServiceError."""
+    def admit(self) -> NotReady | Overloaded | None:
+        """Take a place for one request (None: admitted, give it back with :meth:`release`),
+        or the error to answer at once: draining, not started, or every place taken."""
         if self.draining:
-            raise NotReady("the service is shutting down", headers={"Retry-After": "5"})
+            return NotReady("the service is shutting down", headers={"Retry-After": "5"})
         if self._idle is None:
-            raise NotReady("the workers are starting", headers={"Retry-After": "5"})
+            return NotReady("the workers are starting", headers={"Retry-After": "5"})
         if self.admitted >= self.capacity:
-            raise Overloaded(f"all {self.size} workers are busy and the queue of "
-                             f"{self.settings.queue_size} is full; retry later",
-                             headers={"Retry-After": str(self.settings.retry_after_s)})
+            return Overloaded(f"all {self.size} workers are busy and the queue of "
+                              f"{self.settings.queue_size} is full; retry later",
+                              headers={"Retry-After": str(self.settings.retry_after_s)})
         self.admitted += 1
+        return None
+
+    def release(self) -> None:
+        self.admitted -= 1
+
+    async def run(self, op: str, payload, deadline: float, admitted: bool = False) -> dict:
+        """Run one job on a worker; returns the worker's result dict or raises a ServiceError.
+
+        ``admitted``: the caller holds a place from :meth:`admit` already (it releases it)."""
+        if not admitted:
+            refusal = self.admit()
+            if refusal is not None:
+                raise refusal
         try:
             while True:
                 remaining = deadline - time.monotonic()
@@ -280,7 +295,8 @@ class WorkerPool:
             finally:
                 self.busy -= 1
         finally:
-            self.admitted -= 1
+            if not admitted:
+                self.release()
         if kind == "ok":
             return data
         if kind == "error":

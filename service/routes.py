@@ -1,4 +1,5 @@
-"""The HTTP routes: ``/v1/match``, ``/v1/images``, ``/v1/info``, ``/livez``, ``/readyz``, ``/metrics``.
+"""The HTTP routes: ``/v1/match`` (also ``/match``, the same handler), ``/v1/images``,
+``/v1/info``, ``/livez``, ``/readyz``, ``/metrics``.
 
 Images come as multipart file fields (``image0``, ``image1``; ``image`` for an
 upload) or, in ``/v1/match``, as the id an upload returned (``image0_id``,
@@ -10,6 +11,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import secrets
 import time
 
@@ -31,6 +33,10 @@ __all__ = ["router"]
 router = APIRouter()
 _key_header = APIKeyHeader(name="X-API-Key", auto_error=False,
                            description="needed when the service runs with A2PM_API_KEY")
+
+#: the options field holds JSON: its schema is MatchOptions (added to the document by the app)
+OPTIONS_SCHEMA_EXTRA = {"contentMediaType": "application/json",
+                        "contentSchema": {"$ref": "#/components/schemas/MatchOptions"}}
 
 _ERRORS = {code: {"model": ErrorResponse, "description": what} for code, what in (
     (400, "bad input: an empty or missing image, a malformed form"),
@@ -60,18 +66,41 @@ def _finite(x):
     return x
 
 
-def _parse_options(text: str | None) -> MatchOptions:
+_STRING = re.compile(r'"(?:[^"\\]|\\.)*"?')
+_NOT_BRACKET = re.compile(r"[^\[\]{}]+")
+
+
+def json_depth(text: str) -> int:
+    """How deep the arrays and objects of a JSON text nest, found without parsing it
+    (brackets inside strings do not count; malformed text gets some depth, never an error)."""
+    brackets = _NOT_BRACKET.sub("", _STRING.sub("", text))
+    depth = deepest = 0
+    for ch in brackets:
+        depth += 1 if ch in "[{" else -1
+        deepest = max(deepest, depth)
+    return deepest
+
+
+def _parse_options(text: str | None, settings) -> MatchOptions:
     if text is None or not text.strip():
         return MatchOptions()
+    size = len(text.encode("utf-8", "surrogatepass"))
+    if size > settings.max_options_bytes:
+        raise InvalidOption(f"options is {size} bytes, more than the limit of "
+                            f"{settings.max_options_bytes} bytes", field="options")
+    depth = json_depth(text)
+    if depth > settings.max_options_depth:
+        raise InvalidOption(f"options nests {depth} levels deep, more than the limit of "
+                            f"{settings.max_options_depth}", field="options")
     try:
         raw = json.loads(text)
-    except json.JSONDecodeError as exc:
+    except (ValueError, RecursionError) as exc:  # JSONDecodeError, an over-long integer
         raise InvalidOption(f"options must be a JSON object: {exc}", field="options") from None
     if not isinstance(raw, dict):
         raise InvalidOption(f"options must be a JSON object, got {type(raw).__name__}",
                             field="options")
     try:
-        return MatchOptions.model_validate(raw)
+        opts = MatchOptions.model_validate(raw)
     except ValidationError as exc:
         e = exc.errors()[0]
         name = ".".join(str(p) for p in e["loc"])
@@ -81,12 +110,20 @@ def _parse_options(text: str | None) -> MatchOptions:
                                 field=f"options.{name}") from None
         msg = e["msg"].removeprefix("Value error, ")
         raise InvalidOption(f"options.{name}: {msg}", field=f"options.{name}") from None
+    for name, limit in (("size", settings.max_size), ("max_keypoints", settings.max_keypoints)):
+        value = getattr(opts, name)
+        if value is not None and value > limit:
+            raise InvalidOption(f"options.{name}: {value} is more than this service's limit of "
+                                f"{limit} (max_{name.removeprefix('max_')} in GET /v1/info)",
+                                field=f"options.{name}")
+    return opts
 
 
 async def _read(upload: UploadFile, field: str, request: Request) -> np.ndarray:
     data = await upload.read()
-    return await run_in_threadpool(decode_upload, data, field,
-                                   request.app.state.settings.max_pixels)
+    async with request.app.state.decode_slots:
+        return await run_in_threadpool(decode_upload, data, field,
+                                       request.app.state.settings.max_pixels)
 
 
 async def _image(request: Request, upload: UploadFile | None, image_id: str | None,
@@ -112,6 +149,11 @@ def _meta(image: np.ndarray, key: str | None) -> dict:
             "channels": 1 if image.ndim == 2 else 3}
 
 
+def _admitted(request: Request) -> bool:
+    """Whether :class:`service.limits.Admission` gave this request its place already."""
+    return bool(getattr(request.state, "admitted", False))
+
+
 def _deadline(request: Request, timeout_s: float | None = None) -> float:
     limit = request.app.state.settings.deadline_s
     return request.state.t0 + (min(limit, timeout_s) if timeout_s else limit)
@@ -119,6 +161,10 @@ def _deadline(request: Request, timeout_s: float | None = None) -> float:
 
 @router.post("/v1/match", response_model=MatchResponse, responses=_ERRORS,
              dependencies=[Depends(require_key)], summary="Match an image pair")
+@router.post("/match", response_model=MatchResponse, responses=_ERRORS,
+             dependencies=[Depends(require_key)], summary="Match an image pair (alias of /v1/match)",
+             description="The same handler as POST /v1/match, kept for the clients that were "
+                         "promised this path; POST /v1/match is the documented one.")
 async def match(request: Request,
                 image0: UploadFile | None = File(None, description="image 0 (JPEG, PNG, WebP, TIFF, "
                                                  "BMP, PNM; gray or colour; EXIF orientation applied)"),
@@ -128,12 +174,14 @@ async def match(request: Request,
                 image1_id: str | None = Form(None, description="instead of image1: an id"),
                 options: str | None = Form(None, description="a JSON object: "
                                            + ", ".join(MatchOptions.model_fields)
-                                           + " (schema MatchOptions)")):
+                                           + " (schema MatchOptions); at most max_options_bytes "
+                                           "and max_options_depth levels deep (GET /v1/info)",
+                                           json_schema_extra=OPTIONS_SCHEMA_EXTRA)):
     """Areas, point matches and the relative pose of one image pair; coordinates in """ \
         """pixels of the images as sent."""
     request.state.t0 = t0 = time.monotonic()
-    opts = _parse_options(options)
     settings = request.app.state.settings
+    opts = _parse_options(options, settings)
     kwargs = opts.for_worker({"area": settings.area, "matcher": settings.matcher,
                               "size": settings.size})
     a, id0 = await _image(request, image0, image0_id, "image0")
@@ -142,7 +190,7 @@ async def match(request: Request,
     pool = request.app.state.pool
     t_submit = time.monotonic()
     out = await pool.run("match", {"image0": a, "image1": b, "options": kwargs},
-                         _deadline(request, opts.timeout_s))
+                         _deadline(request, opts.timeout_s), admitted=_admitted(request))
     roundtrip = time.monotonic() - t_submit
     metrics = request.app.state.metrics
     timings = {k: float(v) for k, v in out["timings"].items()}
@@ -196,10 +244,22 @@ async def upload(request: Request,
     img = await _read(image, "image", request)
     key = request.app.state.images.put(img)
     out = await request.app.state.pool.run("prepare", {"image": img, "area": area},
-                                           _deadline(request))
+                                           _deadline(request), admitted=_admitted(request))
     request.app.state.metrics.observe_cache(out["cache_hits"])
     return JSONResponse({**_meta(img, key), "area": area, "cache_hits": out["cache_hits"],
                          "seconds": time.monotonic() - t0})
+
+
+def limits(s) -> dict:
+    """Every limit a client can hit, by name (``GET /v1/info``; the OpenAPI description
+    lists the same with their defaults)."""
+    return {"max_body_bytes": s.max_body_bytes, "max_pixels": s.max_pixels,
+            "max_options_bytes": s.max_options_bytes, "max_options_depth": s.max_options_depth,
+            "max_size": s.max_size, "max_keypoints": s.max_keypoints,
+            "max_form_files": s.max_form_files, "max_form_fields": s.max_form_fields,
+            "deadline_s": s.deadline_s, "queue_size": s.queue_size, "workers": s.workers,
+            "capacity": s.workers + s.queue_size, "retry_after_s": s.retry_after_s,
+            "image_store_bytes": s.image_store_bytes}
 
 
 @router.get("/v1/info", response_model=InfoResponse, responses={401: _ERRORS[401]},
@@ -210,9 +270,7 @@ async def info(request: Request):
     import a2pm
     return {"matchers": list(MATCHERS), "area_methods": list(AREAS),
             "defaults": {"area": s.area, "matcher": s.matcher, "size": s.size},
-            "limits": {"max_body_bytes": s.max_body_bytes, "max_pixels": s.max_pixels,
-                       "deadline_s": s.deadline_s, "queue_size": s.queue_size,
-                       "workers": s.workers, "image_store_bytes": s.image_store_bytes},
+            "limits": limits(s),
             "versions": {"a2pm": a2pm.__version__, **pool.versions()},
             "workers": pool.describe(), "coordinates": COORDINATES, "auth": bool(s.api_key)}
 

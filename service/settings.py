@@ -43,6 +43,28 @@ class Settings(BaseSettings):
     max_body_bytes: int = Field(64 * 2 ** 20, ge=1024, description="choice: 64 MiB per request (413)")
     max_pixels: int = Field(40_000_000, ge=1, description="choice: 40 Mpx per image (413), "
                                                           "checked before the full decode")
+    max_options_bytes: int = Field(64 * 1024, ge=256,
+                                   description="choice: the options field (422); the largest valid "
+                                               "options (two K matrices and every key) are < 1 KiB")
+    max_options_depth: int = Field(8, ge=3, le=64,
+                                   description="choice: nesting of the options JSON (422), checked "
+                                               "before it is parsed; valid options nest 3 deep (K)")
+    max_size: int = Field(2048, ge=32, le=4096,
+                          description="choice: the largest options.size (422); the point matcher's "
+                                      "memory grows with its square (a batch of 8 crops at 4096 px "
+                                      "needs ~10 GB)")
+    max_keypoints: int = Field(8192, ge=16, le=32768,
+                               description="choice: the largest options.max_keypoints (422); the "
+                                           "LightGlue matchers' N x N assignment peaks at ~5 GB at "
+                                           "8192 on a CPU, ~70 GB at 32768")
+    max_form_files: int = Field(4, ge=2, description="choice: files in one multipart form (400); "
+                                                     "/v1/match takes 2")
+    max_form_fields: int = Field(16, ge=4, description="choice: non-file fields in one form (400); "
+                                                       "/v1/match takes 3")
+    decode_threads: int = Field(default_factory=lambda: max(1, default_workers() // 2), ge=1, le=64,
+                                description="choice: images decoded at once in the HTTP process "
+                                            "(default: half the cores), so that its event loop "
+                                            "(admission, probes, answers) keeps a core")
     api_key: str | None = Field(None, description="when set, /v1/* needs header X-API-Key "
                                                   "(probes and /metrics stay open)")
     cache_dir: Path | None = Field(None, description="content-addressed cache; default "

@@ -5,7 +5,9 @@
 from __future__ import annotations
 
 import cv2
+import httpx
 import numpy as np
+import pytest
 
 from service.launch import ServerProcess
 
@@ -33,3 +35,22 @@ def start_server(tmp_path_factory, workers: int = 1, env: dict | None = None) ->
     root = tmp_path_factory.mktemp("server")
     full_env = {"A2PM_CACHE_DIR": str(root / "cache"), **(env or {})}
     return ServerProcess(workers=workers, env=full_env, log_path=root / "server.log").start()
+
+
+def server_fixture(workers: int = 1, env: dict | None = None):
+    """A module-scoped fixture: ``start_server`` with these settings, stopped afterwards."""
+    @pytest.fixture(scope="module")
+    def server(tmp_path_factory):
+        s = start_server(tmp_path_factory, workers=workers, env=env)
+        yield s
+        s.stop()
+    return server
+
+
+def http_fixture(timeout: float = 120):
+    """A module-scoped fixture: an ``httpx.Client`` on the module's ``server``."""
+    @pytest.fixture(scope="module")
+    def http(server):
+        with httpx.Client(base_url=server.url, timeout=timeout) as c:
+            yield c
+    return http
