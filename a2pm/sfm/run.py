@@ -34,7 +34,8 @@ default_conf = {
     # choice, measured on fountain-P11 (docs/sfm.md): ALIKED+LightGlue is better than
     # XFeat+LighterGlue on every accuracy column (position error 2.7 vs 4.3 mm, reprojection
     # error 0.39 vs 0.74 px, tracks 5.8 vs 4.0 long) in the same time; the pipeline's XFeat*
-    # has no per-image keypoints to chain into tracks
+    # (semi-dense: its keypoints move from pair to pair) gives 3.6-view tracks and 10x the
+    # rotation error (0.57 deg)
     "matcher": "aliked_lightglue",
     "size": 1024,         # choice: the longer side SfM images are matched at (hloc: 1024-1600)
     # overrides of the point matcher's default_conf; choice, measured on fountain-P11 with
