@@ -54,6 +54,7 @@ import numpy as np
 import torch
 
 from ..area_graph import AreaGraph
+from ..area_graph.boxes import expand_box, fit_inside, scale_boxes
 from ..errors import ConfigError
 from ..point_matchers.base import Matches
 from ..segmentation.boxes import box_iou
@@ -90,6 +91,16 @@ class DMESA(AreaMatcher):
         "threshold": math.exp(-1) / (2 * math.pi),  # T_c, paper implementation details
         "grid_stride": 4,  # choice: p(x) on a 4 px grid of the working frame (160x120 at 640x480)
         "seed": 0,  # choice: the EM's observations are seeded, results are deterministic
+        "min_area_level": None,  # option: a matched box smaller than this graph level's lower
+                              # bound (130^2 at 640x480 for level 1, the source level) is grown
+                              # about its centre to it (SPEC 3's expansion), on both sides.  The
+                              # density box of a few confident patch matches is often 20-60 px
+                              # (and the refined source box with it): a crop of that gives a
+                              # point matcher nothing to work with (issue 11, indoor: 0-10
+                              # matches).  Off by default: on indoor xfeat_lighterglue@640 the
+                              # grown boxes gave AUC@10 62.1 against 64.5 ungrown (support
+                              # selection, auto thresholds), a lower kept precision (0.90 vs
+                              # 0.98) and larger crops.  None: the boxes as the density gives them
     })
 
     def __init__(self, conf: Mapping[str, Any] | None = None, device="auto", cache=None):
@@ -109,6 +120,12 @@ class DMESA(AreaMatcher):
             raise ConfigError("threshold must be in (0, 1)", field="threshold")
         if c["grid_stride"] < 1 or PATCH_MULTIPLE % c["grid_stride"]:
             raise ConfigError(f"grid_stride must divide {PATCH_MULTIPLE}", field="grid_stride")
+        if c["min_area_level"] is not None and (
+                isinstance(c["min_area_level"], bool) or not isinstance(c["min_area_level"], int)
+                or not 0 <= c["min_area_level"] < len(AreaGraph.default_conf["levels"])):
+            raise ConfigError("min_area_level must be None or a graph level "
+                              f"(0..{len(AreaGraph.default_conf['levels']) - 1})",
+                              field="min_area_level")
         self.coarse = CoarseMatcher({k: c[k] for k in _COARSE_KEYS}, self.device, self.cache)
 
     def prepare(self, image: np.ndarray) -> None:
@@ -145,7 +162,31 @@ class DMESA(AreaMatcher):
             reverse = Matches(matches.points1, matches.points0, matches.confidence)
             out += [AreaMatch(bt, bs, score, "1to0") for bs, bt, score in
                     self._direction(image1, gray1, feats1, feats0, sources1, reverse, 1, timings)]
-        return out
+        return [self._grown(m, image0.shape, image1.shape) for m in out]
+
+    def _grown(self, m: AreaMatch, shape0, shape1) -> AreaMatch:
+        """``m`` with each box grown to the size of level ``min_area_level`` (if smaller) and
+        its short side to a quarter of its long one (T_r = 4, SPEC 3), in the area graph's
+        frame, so that the size means the same at every resolution."""
+        level = self.conf["min_area_level"]
+        if level is None:
+            return m
+        side = math.sqrt(AreaGraph.default_conf["levels"][level])
+        fw, fh = AreaGraph.default_conf["frame_size"]
+        boxes = []
+        for box, shape in ((m.box0, shape0), (m.box1, shape1)):
+            h, w = shape[:2]
+            sx, sy = fw / w, fh / h
+            framed = expand_box(scale_boxes(box, sx, sy)[0], side, fw, fh)
+            bw, bh = framed[2] - framed[0], framed[3] - framed[1]
+            short = max(bw, bh) / AreaGraph.default_conf["max_aspect"]  # T_r: no slivers
+            if min(bw, bh) < short:
+                cx, cy = (framed[0] + framed[2]) / 2, (framed[1] + framed[3]) / 2
+                bw, bh = max(bw, short), max(bh, short)
+                framed = fit_inside(np.array([cx - bw / 2, cy - bh / 2, cx + bw / 2, cy + bh / 2]),
+                                    fw, fh)
+            boxes.append(tuple(float(v) for v in scale_boxes(framed, 1 / sx, 1 / sy)[0]))
+        return AreaMatch(boxes[0], boxes[1], m.score, m.direction)
 
     def _direction(self, image: np.ndarray, gray: np.ndarray, fs: DenseFeatures,
                    ft: DenseFeatures, boxes: np.ndarray, matches: Matches, direction: int,

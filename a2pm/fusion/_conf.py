@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from types import MappingProxyType
 from typing import Any, Mapping
 
 from ..config import merge_conf
@@ -17,6 +18,11 @@ default_conf: Mapping[str, Any] = {
     "fit": "stretch",       # choice: a window clipped by the image border is resized to the PM size
                             # ("stretch", SPEC 6 literally) or resized keeping its aspect and
                             # zero-padded bottom/right ("pad", the reference code's padding modes)
+    "max_zoom": 2.0,        # choice: a crop is magnified at most 2x (crop.crop_area; None: always
+                            # `size`, SPEC 6).  indoor xfeat_lighterglue@640: a 50-200 px area
+                            # blown up 3-5x to 640 gave the same AUC (AUC@10 63.1 full run vs
+                            # 64.1 with the cap, same pairs) at a third of the crop matching time
+                            # (issue 11's note)
     "inside": "area",       # choice: keep matches inside the ORIGINAL area boxes ("area"; the
                             # reference code's reject_out_area_flag) or inside the crop windows ("crop")
     "max_areas": 2,         # choice: point-match at most this many area pairs (None: all); each crop
@@ -25,12 +31,20 @@ default_conf: Mapping[str, Any] = {
                             # 4 areas 81.0 / 83.3 at 6.1 / 4.5 s (plain 85.3 / 82.2), measured
                             # before the XFeat* half-pixel fix; after it, kitti@480 AUC@10 82.0 with
                             # 2 areas, 80.5 with 4
+    "select_by": "support",  # choice (issue 11), "score": the area matcher's score; "support": the score times the
+                            # share of the whole-image matches in either box whose partner lies
+                            # in the other box ((both + 1) / (max(in0, in1) + 2); no matches in
+                            # either box: 0.5).  A wrong pair puts its boxes on different things,
+                            # so the whole-image matches leaving box0 land elsewhere (select.py)
     "select_overlap": 0.5,  # choice: skip a pair whose box overlaps a better pair's box more (the
                             # intersection over the smaller box: nested areas crowd one spot)
     "batch_size": 8,        # choice: crops per matcher.match_batch call (memory bound, not a result)
     # --- GAM (SPEC 6, from SGAM) ---
-    "min_matches": 100,     # SPEC 6: an area pair needs more than 100 matches to fit F
-    "min_inliers": 100,     # reference code: ... and more than 100 F inliers (random matches fail)
+    "min_matches": "auto",  # SPEC 6: more than 100 matches to fit F, set for dense matchers;
+                            # "auto" (choice) scales it with the matcher (gam.match_thresholds):
+                            # 100 for xfeat_star, 20-45 for sparse matchers on hard pairs
+    "min_inliers": "auto",  # reference code: ... and more than 100 F inliers; "auto": 2/3 of the
+                            # above
     "f_threshold_px": 1.0,  # SPEC 6: MAGSAC++ with 1 px, in full-image pixels
     "phi": 3.5,             # paper Table "Area matching": phi = 3.5 best; tau = phi * mean_i d_i
     "consistency": "global",  # choice: consistency of area i = median Sampson distance of its
@@ -49,6 +63,10 @@ default_conf: Mapping[str, Any] = {
     "screen_kept": False,   # option: a kept area's inliers must also lie within tau of F_g (or F_c).
                             # rgbd xfeat_star@480 AUC@10 71.4 -> 74.4 with it (plain 81.9); off by
                             # default because docs/results.md was measured without it
+    "collect": "screened",  # step 4: "screened" adds the global matches within global_factor x
+                            # the mean Sampson distance when the kept boxes cover <= occupancy
+                            # (SPEC 6); "all" adds every global match and leaves them to the
+                            # pose estimator
     # --- global match collection (SPEC 6 step 4) ---
     "occupancy": 0.6,       # paper "Match fusion": occupancy ratio 0.6
     "global_factor": 2.0,   # SPEC 6 / reference code: global matches within 2x the mean Sampson distance
@@ -58,15 +76,22 @@ default_conf: Mapping[str, Any] = {
                             # images are one match (overlapping areas); the most confident stays; 0 = off
 }
 
-_CHOICES = {"fit": ("stretch", "pad"), "inside": ("area", "crop"),
+_CHOICES = {"fit": ("stretch", "pad"), "inside": ("area", "crop"), "collect": ("screened", "all"),
+            "select_by": ("score", "support"),
             "consistency": ("global", "consensus", "median", "mean")}
+_AUTO = ("min_matches", "min_inliers")  # "auto" (gam.match_thresholds) or a whole number
 _POSITIVE = ("size", "aspect_ratio", "crop_scale", "batch_size", "f_threshold_px", "phi",
              "global_factor", "global_size")
 
 
 def make_conf(overrides: Mapping[str, Any] | None = None) -> Mapping[str, Any]:
     """Merge ``overrides`` into :data:`default_conf` and validate the values."""
-    conf = merge_conf(default_conf, overrides, owner="fusion")
+    overrides = dict(overrides or {})
+    # "auto" or a whole number: checked below, not by merge_conf's type of the default
+    free = {k: overrides.pop(k) for k in _AUTO if k in overrides}
+    conf = dict(merge_conf(default_conf, overrides, owner="fusion"))
+    conf.update(free)
+    conf = MappingProxyType(conf)
     for key, allowed in _CHOICES.items():
         if conf[key] not in allowed:
             raise ConfigError(f"'{key}' must be one of {', '.join(allowed)}, got {conf[key]!r}",
@@ -79,10 +104,20 @@ def make_conf(overrides: Mapping[str, Any] | None = None) -> Mapping[str, Any]:
                                           or conf["max_areas"] < 1):
         raise ConfigError(f"'max_areas' must be a positive whole number or None, got "
                           f"{conf['max_areas']!r}", field="max_areas")
+    if conf["max_zoom"] is not None and not (isinstance(conf["max_zoom"], (int, float))
+                                             and not isinstance(conf["max_zoom"], bool)
+                                             and conf["max_zoom"] > 0):
+        raise ConfigError(f"'max_zoom' must be a positive number or None, got {conf['max_zoom']!r}",
+                          field="max_zoom")
     if not 0.0 < conf["select_overlap"] <= 1.0:
         raise ConfigError(f"'select_overlap' must lie in (0, 1], got {conf['select_overlap']!r}",
                           field="select_overlap")
-    for key in ("min_matches", "min_inliers", "dedup_px"):
+    for key in ("min_matches", "min_inliers"):
+        if conf[key] != "auto" and (isinstance(conf[key], bool) or not isinstance(conf[key], int)
+                                    or conf[key] < 0):
+            raise ConfigError(f"'{key}' must be 'auto' or a whole number >= 0, got {conf[key]!r}",
+                              field=key)
+    for key in ("dedup_px",):
         if conf[key] < 0:
             raise ConfigError(f"'{key}' must not be negative, got {conf[key]!r}", field=key)
     if not 0.0 <= conf["occupancy"] <= 1.0:

@@ -95,12 +95,15 @@ def crop_window(expanded, width: int, height: int) -> tuple[int, int, int, int]:
 
 
 def crop_area(image: np.ndarray, box, size: int = 480, aspect_ratio: float = 1.0,
-              scale: float = 1.2, fit: str = "stretch") -> Crop:
+              scale: float = 1.2, fit: str = "stretch", max_zoom: float | None = None) -> Crop:
     """Crop the area ``box`` from the full-resolution ``image`` and resize it to the PM input.
 
     ``fit="stretch"`` resizes the window to exactly ``pm_input_size(size, aspect_ratio)``
     (per-axis scales differ only where the image border clipped the window);
     ``fit="pad"`` keeps the window's aspect and zero-pads bottom and right.
+    ``max_zoom``: the PM input is made smaller (same aspect) where it would magnify the
+    window more than this factor: a blurred 4x blow-up of a small area adds pixels, not
+    detail (None: always the full PM size, SPEC 6 literally).
     """
     if fit not in ("stretch", "pad"):
         raise InputError(f"fit must be 'stretch' or 'pad', got {fit!r}", field="fit")
@@ -108,6 +111,9 @@ def crop_area(image: np.ndarray, box, size: int = 480, aspect_ratio: float = 1.0
     out_w, out_h = pm_input_size(size, aspect_ratio)
     expanded = expand_box_to_aspect(box, width, height, aspect_ratio, scale)
     wx0, wy0, wx1, wy1 = crop_window(expanded, width, height)
+    if max_zoom is not None:
+        shrink = min(1.0, max_zoom * max((wx1 - wx0) / out_w, (wy1 - wy0) / out_h))
+        out_w, out_h = max(32, int(round(out_w * shrink))), max(32, int(round(out_h * shrink)))
     patch = image[wy0:wy1, wx0:wx1]
     ww, wh = wx1 - wx0, wy1 - wy0
     if fit == "stretch":

@@ -11,9 +11,9 @@ import numpy as np
 
 from ..image_io import check_image
 from ._conf import default_conf, make_conf
-from .gam import FusionResult, GlobalMatches, geometric_area_matching
+from .gam import FusionResult, GlobalMatches, call_once, resolve_global, geometric_area_matching
 from .matching import match_area_pairs_detailed, match_global
-from .select import select_area_pairs
+from .select import match_support, select_area_pairs
 
 log = logging.getLogger(__name__)
 
@@ -60,14 +60,19 @@ class AreaFusion:
 
         image0, image1 = check_image(image0, "image0"), check_image(image1, "image1")
         area_pairs = [] if area_pairs is None else list(area_pairs)
-        chosen = select_area_pairs(area_pairs, self.conf["max_areas"], self.conf["select_overlap"])
-        area_pairs = [area_pairs[i] for i in chosen]
-        per_area = timed("point_matching", match_area_pairs_detailed, matcher, image0, image1,
-                         area_pairs, conf=self.conf)
         if global_matches is None:
             def global_matches():
                 return timed("global_matching", match_global, matcher, image0, image1,
                              self.conf["global_size"])
+        global_matches = call_once(global_matches)
+        support = None
+        if self.conf["select_by"] == "support" and area_pairs:
+            support = match_support(area_pairs, resolve_global(global_matches))
+        chosen = select_area_pairs(area_pairs, self.conf["max_areas"], self.conf["select_overlap"],
+                                   support)
+        area_pairs = [area_pairs[i] for i in chosen]
+        per_area = timed("point_matching", match_area_pairs_detailed, matcher, image0, image1,
+                         area_pairs, conf=self.conf)
         t_fusion, g_before = time.perf_counter(), timings.get("global_matching", 0.0)
         result = geometric_area_matching(
             [r.matches if r.valid else None for r in per_area],

@@ -21,7 +21,7 @@ from .boxes import occupancy, parse_area_pairs
 log = logging.getLogger(__name__)
 
 __all__ = ["AreaRecord", "FusionResult", "GlobalMatches", "geometric_area_matching",
-           "dedupe_matches"]
+           "dedupe_matches", "match_thresholds"]
 
 #: global matches, or a callable computing them only when they are needed
 GlobalMatches = Union[Matches, Callable[[], Matches], None]
@@ -112,7 +112,7 @@ def _concat(parts: Sequence[Matches]) -> Matches:
                    np.concatenate([p.confidence for p in parts]))
 
 
-def _resolve(global_matches: GlobalMatches) -> Matches:
+def resolve_global(global_matches: GlobalMatches) -> Matches:
     g = global_matches() if callable(global_matches) else global_matches
     if g is None:
         return Matches.empty()
@@ -132,7 +132,7 @@ def _consensus(inliers: Sequence[Matches], global_matches: Matches, thr: float):
     return F if F is not None and mask.sum() >= 8 else None
 
 
-def _once(global_matches: GlobalMatches) -> GlobalMatches:
+def call_once(global_matches: GlobalMatches) -> GlobalMatches:
     """A callable giving the global matches, called at most once; values pass through."""
     if not callable(global_matches):
         return global_matches
@@ -153,6 +153,28 @@ def _check_shape(shape, field: str) -> tuple[int, int]:
     if h < 1 or w < 1:
         raise InputError(f"{field} must be positive, got {shape!r}", field=field)
     return h, w
+
+
+def match_thresholds(conf: Mapping[str, Any], global_matches: GlobalMatches,
+                     n_pairs: int) -> tuple[int, int]:
+    """``(min_matches, min_inliers)`` of step 1.  ``"auto"`` scales them with the point
+    matcher's density: :data:`AUTO_SHARE` of the whole-image match count, within
+    [:data:`AUTO_FLOOR`, 100] (min_inliers: two thirds of that).  100 is SPEC 6's number,
+    set for dense matchers; a sparse matcher with 600 whole-image matches has 30-200 in a
+    right area pair (issue 11), so a fixed 100 threw most right pairs away."""
+    mm, mi = conf["min_matches"], conf["min_inliers"]
+    if "auto" in (mm, mi) and n_pairs:
+        n = len(resolve_global(global_matches))
+        auto = int(round(min(100.0, max(AUTO_FLOOR, AUTO_SHARE * n))))
+        mm = auto if mm == "auto" else mm
+        mi = max(8, (2 * auto) // 3) if mi == "auto" else mi
+    return (100 if mm == "auto" else mm), (100 if mi == "auto" else mi)
+
+
+#: "auto" thresholds: 5 % of the whole-image matches (xfeat_star's 2000-5000 give SPEC 6's
+#: 100; xfeat_lighterglue's 300-900 on indoor pairs give 20-45), never under 20
+AUTO_SHARE = 0.05
+AUTO_FLOOR = 20
 
 
 def geometric_area_matching(area_matches: Sequence[Matches | None], boxes: Sequence[tuple],
@@ -176,23 +198,24 @@ def geometric_area_matching(area_matches: Sequence[Matches | None], boxes: Seque
             raise InputError(f"area_matches[{i}] must be Matches or None, got {type(m).__name__}",
                              field="area_matches")
     boxes = parse_area_pairs(list(boxes))
-    global_matches = _once(global_matches)
+    global_matches = call_once(global_matches)
     windows = list(windows) if windows is not None else [None] * len(boxes)
     thr = conf["f_threshold_px"]
+    min_matches, min_inliers = match_thresholds(conf, global_matches, len(boxes))
 
     # step 1: F_i and its inliers per area pair with enough matches
     status, fits, n_inl = [], {}, [0] * len(boxes)  # fits[i] = (F_i, inlier matches, d_i)
     for i, m in enumerate(area_matches):
         if m is None:
             status.append("invalid_box")
-        elif len(m) <= conf["min_matches"] or len(m) < 8:
+        elif len(m) <= min_matches or len(m) < 8:
             status.append("few_matches")
         else:
             F, mask = estimate_fundamental(m.points0, m.points1, threshold_px=thr)
             n_inl[i] = 0 if F is None else int(mask.sum())
             if F is None or mask.sum() < 8:
                 status.append("no_model")
-            elif mask.sum() <= conf["min_inliers"]:
+            elif mask.sum() <= min_inliers:
                 status.append("few_inliers")
             else:
                 inl = m.select(mask)
@@ -206,7 +229,7 @@ def geometric_area_matching(area_matches: Sequence[Matches | None], boxes: Seque
         tau = conf["phi"] * float(np.mean([d for _, _, d in fits.values()]))
         inliers = [inl for _, inl, _ in fits.values()]
         if conf["consistency"] in ("consensus", "global"):
-            g = _resolve(global_matches)
+            g = resolve_global(global_matches)
             consensus = _consensus([] if conf["consistency"] == "global" else inliers, g, thr)
             if consensus is None and conf["consistency"] == "global":
                 consensus = _consensus(inliers, g, thr)
@@ -235,7 +258,7 @@ def geometric_area_matching(area_matches: Sequence[Matches | None], boxes: Seque
 
     # step 5: nothing kept -> the global matches
     if not kept:
-        return FusionResult(_resolve(global_matches), records, tau, True, False, 0, 0.0, 0.0)
+        return FusionResult(resolve_global(global_matches), records, tau, True, False, 0, 0.0, 0.0)
 
     occ0 = occupancy([boxes[i][0] for i in kept], w0, h0)
     occ1 = occupancy([boxes[i][1] for i in kept], w1, h1)
@@ -247,13 +270,16 @@ def geometric_area_matching(area_matches: Sequence[Matches | None], boxes: Seque
 
     # step 4: global match collection when the kept areas cover little of either image
     collected, n_added, extra = False, 0, Matches.empty()
-    if occ0 <= conf["occupancy"] or occ1 <= conf["occupancy"]:
+    if conf["collect"] == "all":  # every whole-image match; the pose estimator sorts them out
+        extra = resolve_global(global_matches)
+        collected, n_added = True, len(extra)
+    elif occ0 <= conf["occupancy"] or occ1 <= conf["occupancy"]:
         if consensus is not None:  # the model every kept area agreed with
             F = consensus
             mask = sampson_distance(F, fused.points0, fused.points1) <= thr
         else:
             F, mask = estimate_fundamental(fused.points0, fused.points1, threshold_px=thr)
-        g = _resolve(global_matches) if F is not None else Matches.empty()
+        g = resolve_global(global_matches) if F is not None else Matches.empty()
         if F is not None and len(g) and mask.any():
             inl = fused.select(mask)
             mean_sd = float(sampson_distance(F, inl.points0, inl.points1).mean())

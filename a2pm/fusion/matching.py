@@ -76,7 +76,7 @@ def match_area_pairs_detailed(matcher, image0: np.ndarray, image1: np.ndarray, a
             crops.append(None)
             continue
         kw = dict(size=conf["size"], aspect_ratio=conf["aspect_ratio"], scale=conf["crop_scale"],
-                  fit=conf["fit"])
+                  fit=conf["fit"], max_zoom=conf["max_zoom"])
         crops.append((crop_area(image0, c0, **kw), crop_area(image1, c1, **kw)))
     todo = [c for c in crops if c is not None]
     raw = iter(_run_matcher(matcher, [(a.image, b.image) for a, b in todo], conf["batch_size"]))

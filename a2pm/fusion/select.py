@@ -15,9 +15,9 @@ from typing import Any
 
 import numpy as np
 
-from .boxes import parse_area_pairs
+from .boxes import parse_area_pairs, points_inside
 
-__all__ = ["select_area_pairs", "containment"]
+__all__ = ["select_area_pairs", "containment", "match_support"]
 
 
 def containment(boxes: np.ndarray) -> np.ndarray:
@@ -31,15 +31,36 @@ def containment(boxes: np.ndarray) -> np.ndarray:
     return np.where(smaller > 0, wh[..., 0] * wh[..., 1] / np.where(smaller > 0, smaller, 1), 0.0)
 
 
-def select_area_pairs(area_pairs: Any, max_areas: int | None, overlap: float) -> list[int]:
+def match_support(area_pairs: Any, global_matches) -> np.ndarray:
+    """Per area pair, how far the whole-image matches agree with it: ``(both + 1) /
+    (max(in0, in1) + 2)``, where ``in0`` counts the matches whose image-0 point lies in box0,
+    ``in1`` those whose image-1 point lies in box1 and ``both`` those doing both.  About 1
+    when what leaves box0 arrives in box1 (and back); about 0 for boxes on different things;
+    0.5 without evidence (no match in either box)."""
+    parsed = parse_area_pairs([] if area_pairs is None else list(area_pairs))
+    out = np.full(len(parsed), 0.5)
+    if global_matches is None or len(global_matches) == 0:
+        return out
+    for i, (b0, b1) in enumerate(parsed):
+        in0 = points_inside(global_matches.points0, b0)
+        in1 = points_inside(global_matches.points1, b1)
+        out[i] = ((in0 & in1).sum() + 1.0) / (max(in0.sum(), in1.sum()) + 2.0)
+    return out
+
+
+def select_area_pairs(area_pairs: Any, max_areas: int | None, overlap: float,
+                      support: np.ndarray | None = None) -> list[int]:
     """Indices (in input order) of the pairs to match.  ``area_pairs``: what
     :func:`~a2pm.fusion.boxes.parse_area_pairs` accepts; a pair's score is its ``.score``
-    when it has one (else 1, input order breaks ties).  ``max_areas`` None: no cap."""
+    when it has one (else 1, input order breaks ties), times ``support[i]`` when given
+    (:func:`match_support`).  ``max_areas`` None: no cap."""
     items = [] if area_pairs is None else list(area_pairs)
     parsed = parse_area_pairs(items)
     if not parsed:
         return []
     scores = np.array([float(getattr(p, "score", 1.0)) for p in items])
+    if support is not None:
+        scores = scores * np.asarray(support, dtype=np.float64)
     boxes0 = np.array([b0 for b0, _ in parsed])
     boxes1 = np.array([b1 for _, b1 in parsed])
     over0, over1 = containment(boxes0), containment(boxes1)

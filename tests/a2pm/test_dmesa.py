@@ -267,3 +267,20 @@ def test_area_match_validates_its_fields():
                 "direction": "1to0", **kwargs}
         with pytest.raises(InputError):
             AreaMatch(**args)
+
+
+def test_min_area_level_grows_small_and_thin_boxes_to_the_level_size():
+    from a2pm.area_matchers.base import AreaMatch
+    from a2pm.area_matchers.dmesa import DMESA
+    d = DMESA({"min_area_level": 1})
+    m = AreaMatch((100, 100, 120, 114), (10, 20, 300, 30), 0.5, "0to1")
+    g = d._grown(m, (360, 540), (360, 540))
+    for box, orig in ((g.box0, m.box0), (g.box1, m.box1)):
+        w, h = (box[2] - box[0]) * 640 / 540, (box[3] - box[1]) * 480 / 360   # graph frame
+        assert w * h >= 130 ** 2 - 1e-6 and max(w / h, h / w) <= 4 + 1e-9
+        assert box[0] <= orig[0] and box[1] <= orig[1] and box[2] >= orig[2] and box[3] >= orig[3]
+        assert 0 <= box[0] and 0 <= box[1] and box[2] <= 540 and box[3] <= 360
+    assert g.score == m.score and g.direction == m.direction
+    assert DMESA()._grown(m, (360, 540), (360, 540)) is m                    # off by default
+    with pytest.raises(ConfigError):
+        DMESA({"min_area_level": 9})

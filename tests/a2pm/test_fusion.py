@@ -23,7 +23,7 @@ W, H = 640, 480
 # ---------------------------------------------------------------- crop E -> C
 
 def test_defaults_state_the_paper_and_spec_values():
-    assert default_conf["phi"] == 3.5 and default_conf["min_matches"] == 100
+    assert default_conf["phi"] == 3.5 and default_conf["min_matches"] == "auto"
     assert default_conf["f_threshold_px"] == 1.0 and default_conf["occupancy"] == 0.6
     assert default_conf["global_factor"] == 2.0 and default_conf["crop_scale"] == 1.2
     assert default_conf["size"] == 480 and default_conf["aspect_ratio"] == 1.0
@@ -272,8 +272,10 @@ def test_global_collection_adds_only_consistent_matches(scene):
     # matches are asked for once (the consensus F), and not at all by the "median" consistency
     for consistency, calls in (("consensus", 1), ("median", 0)):
         glob.calls = 0
+        # fixed thresholds: "auto" ones count the global matches, which asks for them
         r = geometric_area_matching(ms, boxes, (H, W), (H, W), glob,
-                                    conf={"occupancy": 0.05, "consistency": consistency})
+                                    conf={"occupancy": 0.05, "consistency": consistency,
+                                          "min_matches": 100, "min_inliers": 100})
         assert not r.global_collected and r.n_global_added == 0 and glob.calls == calls
 
 
@@ -470,3 +472,52 @@ def test_screen_kept_keeps_only_area_matches_the_whole_image_geometry_accepts(sc
     d = sampson_distance(F_g, screened.matches.points0, screened.matches.points1)
     assert d.max() <= screened.tau + 1e-9
     assert 0.5 * len(plain.matches) < len(screened.matches) < len(plain.matches)
+
+
+def test_sparse_matcher_areas_of_80_matches_are_kept_with_auto_thresholds(scene):
+    """A sparse matcher: 80 correct matches per area pair and 500 whole-image matches.  SPEC
+    6's fixed 100 falls back to the whole image; "auto" (5 % of 500 -> the floor of 20)
+    keeps every area and collects the consistent global matches."""
+    ms, boxes = _split([scene.area(b, count=80) for b in GOOD_BOXES])
+    good, bad = scene.global_matches(n_good=400, n_bad=100)
+    glob = Matches(np.concatenate([good.points0, bad.points0]),
+                   np.concatenate([good.points1, bad.points1]), np.full(500, 0.5))
+    fixed = geometric_area_matching(ms, boxes, (H, W), (H, W), glob,
+                                    conf={"min_matches": 100, "min_inliers": 100})
+    assert fixed.fallback_used and {a.status for a in fixed.areas} == {"few_matches"}
+    auto = geometric_area_matching(ms, boxes, (H, W), (H, W), glob)
+    assert auto.kept == (0, 1, 2) and not auto.fallback_used
+    assert np.percentile(sampson_distance(scene.F1, auto.matches.points0, auto.matches.points1),
+                         95) < 1.5
+    from a2pm.fusion.gam import match_thresholds
+    conf = {"min_matches": "auto", "min_inliers": "auto"}
+    assert match_thresholds(conf, glob, 3) == (25, 16)
+    assert match_thresholds(conf, Matches.empty(), 3) == (20, 13)
+    assert match_thresholds(conf, scene.global_matches(n_good=4000)[0], 3) == (100, 66)
+    with pytest.raises(ConfigError) as e:
+        AreaFusion({"min_matches": "many"})
+    assert e.value.field == "min_matches"
+
+
+def test_selection_by_whole_image_support_prefers_the_right_pair(scene):
+    from a2pm.area_matchers.base import AreaMatch
+    from a2pm.fusion.select import match_support, select_area_pairs
+    glob = scene.global_matches(n_good=1500, n_bad=0)[0]
+    right = scene.area(GOOD_BOXES[0])[1]
+    wrong = (GOOD_BOXES[0], (400.0, 300.0, 600.0, 470.0))     # box1 on another part of image 1
+    empty = ((0.0, 0.0, 1.0, 1.0), (0.0, 0.0, 1.0, 1.0))      # no match in either box
+    sup = match_support([right, wrong, empty], glob)
+    assert sup[0] > 0.9 and sup[1] < 0.1 and sup[2] == 0.5
+    pairs = [AreaMatch(*wrong, 0.9, "0to1"), AreaMatch(*right, 0.6, "0to1")]
+    assert select_area_pairs(pairs, 1, 0.5) == [0]                        # by score: the wrong one
+    assert select_area_pairs(pairs, 1, 0.5, match_support(pairs, glob)) == [1]
+
+
+def test_crops_are_magnified_at_most_max_zoom():
+    img = np.zeros((480, 640), np.uint8)
+    c = crop_area(img, (300, 200, 350, 250), size=640, max_zoom=2.0)     # 60 px window -> 120
+    assert c.window[2] - c.window[0] == 60 and c.image.shape == (120, 120)
+    assert c.scale == pytest.approx((0.5, 0.5))
+    big = crop_area(img, (0, 0, 600, 450), size=640, max_zoom=2.0)       # no magnification: 640
+    assert big.image.shape == (640, 640)
+    np.testing.assert_allclose(c.to_full(c.to_crop(np.array([[310.0, 215.0]]))), [[310.0, 215.0]])

@@ -75,6 +75,8 @@ def test_identical_images(pipeline, rgbd_pair):
     ({"matcher": "superglue"}, "matcher"),
     ({"size": 0}, "size"),
     ({"max_matches": -1}, "max_matches"),
+    ({"estimator": "ransac"}, "estimator"),
+    ({"estimator_threshold": -1.0}, "estimator_threshold"),
 ])
 def test_bad_settings_are_clear_errors(pipeline, rgbd_pair, kwargs, field):
     a, b, _ = rgbd_pair
@@ -111,3 +113,16 @@ def test_areas_of_unrelated_images_give_a_well_formed_result(pipeline, rgbd_pair
     assert len(result.areas) <= AreaFusion.default_conf["max_areas"]
     assert sum(r.kept for r in result.areas) == 0 and result.fallback_used
     assert result.matches.points1[:, 0].max() < street.shape[1] if len(result.matches) else True
+
+
+@pytest.mark.parametrize("estimator", ["opencv", "poselib"])
+def test_estimator_option_end_to_end(pipeline, rgbd_pair, estimator):
+    a, b, row = rgbd_pair
+    r = pipeline.match(a, b, area="none", matcher="xfeat", size=480, K0=row["K0"], K1=row["K1"],
+                       estimator=estimator)
+    assert r.settings["estimator"] == estimator and r.settings["estimator_threshold"] is None
+    assert max(pose_error_deg(r.pose, np.array(row["T_0to1"]))) < 10.0
+    assert r.pose.inliers.shape == (len(r.matches),) and r.pose.n_inliers > 50
+    f = pipeline.match(a, b, area="none", matcher="xfeat", size=480, estimator=estimator,
+                       estimator_threshold=2.0)
+    assert f.F.shape == (3, 3) and f.F_inliers.sum() > 50
