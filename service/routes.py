@@ -183,7 +183,7 @@ async def match(request: Request,
     settings = request.app.state.settings
     opts = _parse_options(options, settings)
     kwargs = opts.for_worker({"area": settings.area, "matcher": settings.matcher,
-                              "size": settings.size})
+                              "size": settings.size, "estimator": settings.estimator})
     a, id0 = await _image(request, image0, image0_id, "image0")
     b, id1 = await _image(request, image1, image1_id, "image1")
     decode_s = time.monotonic() - t0
@@ -269,7 +269,8 @@ async def info(request: Request):
     pool = request.app.state.pool
     import a2pm
     return {"matchers": list(MATCHERS), "area_methods": list(AREAS),
-            "defaults": {"area": s.area, "matcher": s.matcher, "size": s.size},
+            "defaults": {"area": s.area, "matcher": s.matcher, "size": s.size,
+                         "estimator": s.estimator},
             "limits": limits(s),
             "versions": {"a2pm": a2pm.__version__, **pool.versions()},
             "workers": pool.describe(), "coordinates": COORDINATES, "auth": bool(s.api_key)}

@@ -65,6 +65,13 @@ class MatchOptions(BaseModel):
     mesa_max_energy: float | None = Field(
         None, ge=0, le=1, description="area 'mesa' only: T_Emax, the highest global energy of an "
         "area match (paper: 0.35 indoor, the default; 0.30 outdoor; 0.25 driving)")
+    estimator: Literal["opencv", "poselib"] | None = Field(
+        None, description="robust estimator of the pose (E) or F: 'opencv' (MAGSAC++) or "
+        "'poselib' (LO-RANSAC); default: the service's")
+    estimator_threshold: float | None = Field(
+        None, gt=0, le=100, description="the estimator's inlier threshold (px: at `size` for E, "
+        "in the images as sent for F); default: the estimator's own (opencv 0.5 px for E, "
+        "poselib 1 px; 1 px for F)")
 
     timeout_s: float | None = Field(None, gt=0, le=3600, description="this request's deadline (s, "
                                     "queue wait included; 504 past it), at most the service's")
@@ -100,7 +107,9 @@ class MatchOptions(BaseModel):
                 "size": self.size or defaults["size"], "K0": self.K0, "K1": self.K1,
                 "max_matches": self.max_matches,
                 "matcher_conf": {"max_keypoints": self.max_keypoints} if self.max_keypoints else None,
-                "area_conf": area_conf, "fusion_conf": fusion or None}
+                "area_conf": area_conf, "fusion_conf": fusion or None,
+                "estimator": self.estimator or defaults.get("estimator", "opencv"),
+                "estimator_threshold": self.estimator_threshold}
 
 
 class ErrorDetail(BaseModel):

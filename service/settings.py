@@ -77,6 +77,8 @@ class Settings(BaseSettings):
     area: Literal["dmesa", "mesa", "none"] = Field("dmesa", description="default area method (SPEC 5)")
     matcher: str = Field("xfeat_star", description="default point matcher (Pipeline.default_conf)")
     size: int = Field(640, ge=32, le=4096, description="default matcher input size (longer side, px)")
+    estimator: Literal["opencv", "poselib"] = Field(
+        "opencv", description="default robust estimator of the pose / F (Pipeline.default_conf)")
     warmup: bool = Field(True, description="each worker runs one small match before it is ready")
     warmup_area: Literal["dmesa", "mesa", "none"] | None = Field(
         None, description="area method of the warm-up match (default: the default area)")

@@ -63,7 +63,8 @@ def _run_match(pipeline, payload: dict) -> dict:
     r = pipeline.match(payload["image0"], payload["image1"], area=o["area"], matcher=o["matcher"],
                        size=o["size"], K0=o.get("K0"), K1=o.get("K1"),
                        max_matches=o.get("max_matches"), matcher_conf=o.get("matcher_conf"),
-                       area_conf=o.get("area_conf"), fusion_conf=o.get("fusion_conf"))
+                       area_conf=o.get("area_conf"), fusion_conf=o.get("fusion_conf"),
+                       estimator=o.get("estimator"), estimator_threshold=o.get("estimator_threshold"))
     seconds = time.perf_counter() - t0
     m = r.matches
     pose = {"model": "essential" if o.get("K0") is not None else "fundamental",

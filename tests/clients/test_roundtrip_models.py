@@ -77,3 +77,14 @@ def test_mesa_through_the_client(server, row, data_dir):
         strict = c.match(root / row["image0"], root / row["image1"], area="mesa", mesa_max_energy=0.0)
         assert strict.n_area_pairs == 0 and strict.fallback_used and len(strict) > 200
         assert strict.settings["area_conf"] == {"max_energy": 0.0}
+
+
+def test_estimator_through_the_client(server, row, data_dir):
+    """options.estimator / estimator_threshold reach the pipeline and come back in settings."""
+    root = data_dir / "rgbd"
+    with Client(server.url) as c:
+        assert c.info()["defaults"]["estimator"] == "opencv"
+        r = c.match(root / row["image0"], root / row["image1"], area="none", K0=row["K0"],
+                    K1=row["K1"], estimator="poselib", estimator_threshold=1.5)
+        assert r.settings["estimator"] == "poselib" and r.settings["estimator_threshold"] == 1.5
+        check_pose(r, row)

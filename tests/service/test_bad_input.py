@@ -121,6 +121,8 @@ def test_too_many_pixels_is_413_before_decoding(http, files):
     ({"K0": np.eye(3).tolist()}, "options.K1", "both"),
     ({"area": "dmesa", "mesa_max_energy": 0.3}, "options.mesa_max_energy", "'mesa' only"),
     ({"area": "mesa", "mesa_max_energy": 1.5}, "options.mesa_max_energy", "1"),
+    ({"estimator": "ransac"}, "options.estimator", "poselib"),
+    ({"estimator_threshold": 0}, "options.estimator_threshold", "0"),
 ])
 def test_bad_options_are_422_naming_field_and_allowed(http, files, options, field, needle):
     err = error_of(http.post("/v1/match", files=files, data={"options": json.dumps(options)}), 422, field)
