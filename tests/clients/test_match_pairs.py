@@ -11,7 +11,7 @@ import pytest
 
 from a2pm.cli import main as cli
 from a2pm_client import Client
-from client_helpers import launch
+from client_helpers import launch_with
 
 pytestmark = pytest.mark.slow
 
@@ -21,9 +21,7 @@ SETTINGS = ["--size", "512", "--max-keypoints", "1024", "--area", "none",
 
 @pytest.fixture(scope="module")
 def server(tmp_path_factory):
-    s = launch(tmp_path_factory, workers=1, env={
-        "A2PM_AREA": "none", "A2PM_MATCHER": "xfeat_lighterglue", "A2PM_SIZE": "512",
-        "A2PM_WARMUP_AREA": "none", "A2PM_WARMUP_MATCHER": "xfeat_lighterglue"})
+    s = launch_with(tmp_path_factory, "none", "xfeat_lighterglue", 512)
     yield s
     s.stop()
 

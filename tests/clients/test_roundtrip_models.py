@@ -10,7 +10,7 @@ import pytest
 
 from a2pm.geometry import Pose, pose_error_deg
 from a2pm_client import Client
-from client_helpers import launch
+from client_helpers import launch_with
 
 pytestmark = pytest.mark.slow
 
@@ -22,9 +22,7 @@ def row(data_dir):
 
 @pytest.fixture(scope="module")
 def server(tmp_path_factory):
-    s = launch(tmp_path_factory, workers=1, env={
-        "A2PM_AREA": "dmesa", "A2PM_MATCHER": "xfeat", "A2PM_SIZE": "480",
-        "A2PM_WARMUP_AREA": "dmesa", "A2PM_WARMUP_MATCHER": "xfeat"})
+    s = launch_with(tmp_path_factory, "dmesa", "xfeat", 480)
     yield s
     s.stop()
 
