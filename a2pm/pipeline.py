@@ -43,8 +43,10 @@ class MatchResult:
 
     ``matches``: the fused matches, pixels of the images as given.  ``areas``: one
     record per point-matched area pair (boxes, match count, kept, mean Sampson distance);
-    empty for ``area="none"``.  ``area_pairs``: every pair the area matcher proposed
-    (``AreaMatch``, boxes and score), of which the fusion point-matched ``areas``.  ``pose``: R, t (X1 = R X0 + t, |t| = 1) and the inlier
+    empty for ``area="none"``.  ``area_pairs``: the pairs the area matcher proposed
+    (``AreaMatch``, boxes and score) that the whole-image matches support (the fusion's
+    ``min_support`` screen), of which the fusion point-matched ``areas``;
+    ``screened_out``: the proposals the screen dropped; ``n_area_pairs``: all proposals.  ``pose``: R, t (X1 = R X0 + t, |t| = 1) and the inlier
     mask when K0 and K1 are given, else None; ``F``: the fundamental matrix when K
     is missing, ``F_inliers`` its MAGSAC++ inlier mask over ``matches``.  ``fallback_used``: no area pair was kept and the whole-image
     matches were returned.  ``timings``: seconds per stage; ``cache_hits``: per
@@ -59,6 +61,7 @@ class MatchResult:
     fallback_used: bool = False
     n_area_pairs: int = 0
     area_pairs: tuple = ()
+    screened_out: tuple = ()
     timings: Mapping[str, float] = field(default_factory=dict)
     cache_hits: Mapping[str, bool] = field(default_factory=dict)
     settings: Mapping[str, Any] = field(default_factory=dict)
@@ -201,6 +204,7 @@ class Pipeline:
         timer = _Timer()
         hits: dict[str, bool] = {}
         records: tuple = ()
+        pairs, dropped = [], []
         fallback = False
         n_pairs = 0
         if area == "none":
@@ -217,6 +221,9 @@ class Pipeline:
                                                   **(fusion_conf or {})})
             fused: FusionResult = fusion(pm, image0, image1, pairs, timings=timer.timings)
             matches, records, fallback = fused.matches, fused.areas, fused.fallback_used
+            screened = set(range(len(pairs)) if fused.screened is None else fused.screened)
+            pairs, dropped = ([p for i, p in enumerate(pairs) if i in screened],
+                              [p for i, p in enumerate(pairs) if i not in screened])
         matches = matches.top(max_matches)
         pose, F, F_inliers = None, None, None
         with timer("pose"):
@@ -232,7 +239,8 @@ class Pipeline:
         return MatchResult(matches=matches, areas=tuple(records), pose=pose, F=F,
                            F_inliers=None if F is None else np.asarray(F_inliers, dtype=bool),
                            fallback_used=fallback, n_area_pairs=n_pairs,
-                           area_pairs=tuple(pairs) if area != "none" else (), timings=dict(timer.timings),
+                           area_pairs=tuple(pairs), screened_out=tuple(dropped),
+                           timings=dict(timer.timings),
                            cache_hits=hits, settings=settings)
 
 

@@ -234,12 +234,15 @@ def _coverage(boxes, shape, cells: int = 160) -> float:
 
 
 def area_metrics(pair: Pair, areas, shape0, shape1, depth0=None, proposals=None,
-                 fallback: bool | None = None, truth: AreaTruth | None = None) -> dict:
+                 fallback: bool | None = None, truth: AreaTruth | None = None,
+                 screened_out=()) -> dict:
     """AOR of each point-matched area pair where the ground truth allows, ACR of the pair
     (percent), and the stage diagnostics: which proposals (``proposals``: every area pair
     the area matcher returned; default ``areas``) and which GAM-kept pairs are right
     (:mod:`a2pm.eval.area_truth`), the matches of each point-matched pair, GAM's status
-    counts and whether the whole-image fallback was used."""
+    counts and whether the whole-image fallback was used.  ``screened_out``: the proposals
+    the fusion's support screen dropped (judged as ``raw_right``, with ``right``, over
+    everything the area matcher returned)."""
     boxes0 = [a.box0 for a in areas]
     boxes1 = [a.box1 for a in areas]
     out = {"n_areas": len(areas), "n_areas_kept": sum(bool(getattr(a, "kept", True)) for a in areas),
@@ -255,6 +258,7 @@ def area_metrics(pair: Pair, areas, shape0, shape1, depth0=None, proposals=None,
     proposals = list(areas if proposals is None else proposals)
     out["n_proposals"] = len(proposals)
     out["right"] = [truth.is_right(a.box0, a.box1) for a in proposals]
+    out["raw_right"] = out["right"] + [truth.is_right(a.box0, a.box1) for a in screened_out]
     out["kept_right"] = [truth.is_right(a.box0, a.box1) for a in areas if getattr(a, "kept", False)]
     statuses = [a.status for a in areas if getattr(a, "status", None) is not None]
     out["gam_status"] = {s: statuses.count(s) for s in sorted(set(statuses))}
@@ -271,7 +275,8 @@ def _share(values: list) -> float | None:
 
 def area_summary(rows: list[dict]) -> dict:
     """Means over a set: AOR and AMP@0.6 over all judged area pairs, ACR over image pairs;
-    ``area_precision`` (share of the judged proposals that are right), ``kept_precision``
+    ``area_precision`` (share of the judged proposals that are right, after the fusion's
+    support screen), ``raw_precision`` (the same before it), ``kept_precision``
     (the same over GAM-kept pairs), ``fallback_share`` (share of pairs answered with the
     whole-image matches), ``matches_per_area`` (median over point-matched area pairs) and
     ``gam_status`` (area pairs by GAM status, summed)."""
@@ -284,6 +289,7 @@ def area_summary(rows: list[dict]) -> dict:
     if rows and "right" in rows[0]:
         out["proposals_per_pair"] = float(np.mean([r["n_proposals"] for r in rows]))
         out["area_precision"] = _share([v for r in rows for v in r["right"]])
+        out["raw_precision"] = _share([v for r in rows for v in r.get("raw_right", r["right"])])
         out["kept_precision"] = _share([v for r in rows for v in r["kept_right"]])
         out["fallback_share"] = float(np.mean([bool(r["fallback"]) for r in rows]))
         per_area = [v for r in rows for v in r["area_matches"]]

@@ -88,14 +88,18 @@ def _diagnostics_table(results: list[dict]) -> str:
     runs = [r for r in results if r["area"] != "none" and "fallback_share" in r["summary"]]
     if not runs:
         return ""
-    headers = ["set", "matcher", "size", "area", "proposals/pair", "area precision",
-               "kept precision", "fallback share", "matches/area", "GAM status"]
+    headers = ["set", "matcher", "size", "area", "proposals/pair", "raw precision",
+               "area precision", "kept precision", "fallback share", "matches/area", "GAM status"]
     rows = []
     for r in runs:
         s = r["summary"]
         status = ", ".join(f"{k} {v}" for k, v in s.get("gam_status", {}).items()) or "-"
+        # a run from before the fusion's support screen: its area_precision is the raw one
+        raw, screened = ((s.get("raw_precision"), s.get("area_precision")) if "raw_precision" in s
+                         else (s.get("area_precision"), None))
         rows.append([Path(r["data"]).name, r["matcher"], r["size"], r["area"],
-                     s.get("proposals_per_pair"), s.get("area_precision"), s.get("kept_precision"),
+                     s.get("proposals_per_pair"), raw, screened,
+                     s.get("kept_precision"),
                      s.get("fallback_share"), s.get("matches_per_area"), status])
     return format_table(headers, rows, True)
 
@@ -131,10 +135,14 @@ def render_results_page(results: list[dict], command: str, not_run: list[str] = 
     diagnostics = _diagnostics_table(results)
     if diagnostics:
         lines += ["## What each stage did", "",
-                  "Per area run: area pairs proposed per image pair; `area precision`, the share "
-                  "of the proposals whose boxes show the same part of the scene (both boxes' "
-                  "grid points carried by depth, a homography or the true epipolar lines into "
-                  "the other box, at least half of them each way: `a2pm/eval/area_truth.py`); "
+                  "Per area run: area pairs per image pair that passed the fusion's support "
+                  "screen; `raw precision`, the share of the area matcher's proposals whose "
+                  "boxes show the same part of the scene (both boxes' grid points carried by "
+                  "depth, a homography or the true epipolar lines into the other box, at least "
+                  "half of them each way: `a2pm/eval/area_truth.py`); `area precision`, the "
+                  "same over the proposals that passed the screen (`min_support`: whole-image "
+                  "matches leaving one box must land in the other; `-`: a run made before the "
+                  "screen); "
                   "`kept precision`, the same over the pairs GAM kept; `fallback share`, the "
                   "image pairs answered with the whole-image matches alone; `matches/area`, the "
                   "median match count of a point-matched area pair; GAM's verdicts, summed.",

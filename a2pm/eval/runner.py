@@ -115,7 +115,8 @@ def evaluate_set(evalset: EvalSet, matcher: PointMatcher, size: int = 640, area:
                                 estimator, estimator_threshold))
         if area != "none":
             row.update(area_metrics(pair, result.areas, image0.shape, image1.shape, depth0,
-                                    proposals=result.area_pairs, fallback=result.fallback_used))
+                                    proposals=result.area_pairs, fallback=result.fallback_used,
+                                    screened_out=result.screened_out))
         rows.append(row)
     bar.close()
     return {

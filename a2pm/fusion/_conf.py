@@ -36,6 +36,12 @@ default_conf: Mapping[str, Any] = {
                             # in the other box ((both + 1) / (max(in0, in1) + 2); no matches in
                             # either box: 0.5).  A wrong pair puts its boxes on different things,
                             # so the whole-image matches leaving box0 land elsewhere (select.py)
+    "min_support": 0.5,     # choice (issue 11): a proposal is dropped before selection when its
+                            # support is below this or fewer than `min_joining` whole-image matches
+                            # join its boxes (select.support_screen; None: no screen).  Indoor,
+                            # DMESA + xfeat_lighterglue@640: raw proposals 0.62 right; passing
+                            # 0.9 right, 98 % of the right ones passing (issue 11's note)
+    "min_joining": 3,       # choice: see min_support
     "select_overlap": 0.5,  # choice: skip a pair whose box overlaps a better pair's box more (the
                             # intersection over the smaller box: nested areas crowd one spot)
     "batch_size": 8,        # choice: crops per matcher.match_batch call (memory bound, not a result)
@@ -120,6 +126,12 @@ def make_conf(overrides: Mapping[str, Any] | None = None) -> Mapping[str, Any]:
     for key in ("dedup_px",):
         if conf[key] < 0:
             raise ConfigError(f"'{key}' must not be negative, got {conf[key]!r}", field=key)
+    if conf["min_support"] is not None and not 0.0 <= conf["min_support"] <= 1.0:
+        raise ConfigError(f"'min_support' must lie in [0, 1] or be None, got "
+                          f"{conf['min_support']!r}", field="min_support")
+    if conf["min_joining"] is None or conf["min_joining"] < 0:
+        raise ConfigError(f"'min_joining' must be a whole number >= 0, got "
+                          f"{conf['min_joining']!r}", field="min_joining")
     if not 0.0 <= conf["occupancy"] <= 1.0:
         raise ConfigError(f"'occupancy' must lie in [0, 1], got {conf['occupancy']!r}",
                           field="occupancy")

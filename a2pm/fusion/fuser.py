@@ -13,7 +13,7 @@ from ..image_io import check_image
 from ._conf import default_conf, make_conf
 from .gam import FusionResult, GlobalMatches, call_once, resolve_global, geometric_area_matching
 from .matching import match_area_pairs_detailed, match_global
-from .select import match_support, select_area_pairs
+from .select import match_support, select_area_pairs, support_counts, support_screen
 
 log = logging.getLogger(__name__)
 
@@ -44,8 +44,11 @@ class AreaFusion:
         ``global_matches``: whole-image matches in full-image pixels, or a callable, or
         None to let ``matcher`` compute them at ``conf["global_size"]`` only when GAM needs
         them (collection or fallback).
-        Only the pairs :func:`~a2pm.fusion.select.select_area_pairs` picks are matched
-        (``max_areas``, ``select_overlap``); ``FusionResult.areas`` lists those.
+        Proposals the whole-image matches speak against are dropped first
+        (:func:`~a2pm.fusion.select.support_screen`, ``min_support``, ``min_joining``;
+        ``FusionResult.screened`` lists the indices that passed); of the rest only the pairs
+        :func:`~a2pm.fusion.select.select_area_pairs` picks are matched (``max_areas``,
+        ``select_overlap``); ``FusionResult.areas`` lists those.
         ``timings``: when given, seconds are added under ``point_matching`` (the area
         crops), ``global_matching`` (whole images, only if needed) and ``fusion`` (GAM).
         """
@@ -65,9 +68,16 @@ class AreaFusion:
                 return timed("global_matching", match_global, matcher, image0, image1,
                              self.conf["global_size"])
         global_matches = call_once(global_matches)
-        support = None
-        if self.conf["select_by"] == "support" and area_pairs:
-            support = match_support(area_pairs, resolve_global(global_matches))
+        support, passed = None, list(range(len(area_pairs)))
+        if area_pairs and (self.conf["select_by"] == "support"
+                           or self.conf["min_support"] is not None):
+            counts = support_counts(area_pairs, resolve_global(global_matches))
+            passed = [int(i) for i in np.flatnonzero(support_screen(
+                counts, self.conf["min_support"], self.conf["min_joining"]))]
+            if self.conf["select_by"] == "support":
+                support = match_support(None, None, counts=counts)[passed]
+        proposals = area_pairs
+        area_pairs = [proposals[i] for i in passed]
         chosen = select_area_pairs(area_pairs, self.conf["max_areas"], self.conf["select_overlap"],
                                    support)
         area_pairs = [area_pairs[i] for i in chosen]
@@ -79,7 +89,7 @@ class AreaFusion:
             [(r.box0, r.box1) for r in per_area], image0.shape, image1.shape,
             global_matches=global_matches, conf=self.conf,
             windows=[(r.crop0.window, r.crop1.window) if r.valid else None for r in per_area])
-        result = replace(result, areas=tuple(
+        result = replace(result, screened=tuple(passed), areas=tuple(
             replace(rec, score=None if getattr(pair, "score", None) is None else float(pair.score))
             for rec, pair in zip(result.areas, area_pairs)))
         # GAM's own time, without the global matching it may have triggered

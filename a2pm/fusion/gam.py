@@ -68,7 +68,9 @@ class FusionResult:
     order; ``tau``: the GAM threshold (px, None without a fitted area); ``fallback_used``:
     no area kept, ``matches`` are the global matches; ``global_collected``: global matches
     were screened (step 4) and ``n_global_added`` passed (counted before de-duplication);
-    ``occupancy0``/``occupancy1``: share of each image covered by the kept boxes.
+    ``occupancy0``/``occupancy1``: share of each image covered by the kept boxes;
+    ``screened``: the indices of the proposals that passed the support screen
+    (:class:`~a2pm.fusion.AreaFusion`; None when GAM ran on its own).
     """
 
     matches: Matches
@@ -79,6 +81,7 @@ class FusionResult:
     n_global_added: int
     occupancy0: float
     occupancy1: float
+    screened: tuple[int, ...] | None = None
 
     @property
     def kept(self) -> tuple[int, ...]:
@@ -89,7 +92,8 @@ class FusionResult:
         return {"n_matches": len(self.matches), "areas": [a.to_dict() for a in self.areas],
                 "tau": self.tau, "fallback_used": self.fallback_used,
                 "global_collected": self.global_collected, "n_global_added": self.n_global_added,
-                "occupancy0": self.occupancy0, "occupancy1": self.occupancy1}
+                "occupancy0": self.occupancy0, "occupancy1": self.occupancy1,
+                "screened": None if self.screened is None else list(self.screened)}
 
 
 def dedupe_matches(matches: Matches, grid_px: float = 1.0) -> Matches:

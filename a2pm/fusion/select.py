@@ -7,6 +7,12 @@ number of crops decides the pipeline's cost.  DMESA finds 10-20 area pairs on a
 levels).  Greedy selection: best score first, a pair is skipped when either of its
 boxes overlaps (intersection over the smaller box) more than ``overlap`` with
 the same side of a pair already taken, and selection stops at ``max_areas``.
+
+Before that, :func:`support_screen` drops the proposals the whole-image matches speak
+against (``min_support``): a pair whose boxes show different things sends the matches that
+leave box0 elsewhere.  Indoor, DMESA + xfeat_lighterglue@640: 0.62 of the raw proposals are
+right; of those with support >= 0.5 and at least 3 matches joining the boxes, 0.9, with
+98 % of the right ones still there (issue 11's note).
 """
 
 from __future__ import annotations
@@ -17,7 +23,7 @@ import numpy as np
 
 from .boxes import parse_area_pairs, points_inside
 
-__all__ = ["select_area_pairs", "containment", "match_support"]
+__all__ = ["select_area_pairs", "containment", "match_support", "support_counts", "support_screen"]
 
 
 def containment(boxes: np.ndarray) -> np.ndarray:
@@ -31,21 +37,39 @@ def containment(boxes: np.ndarray) -> np.ndarray:
     return np.where(smaller > 0, wh[..., 0] * wh[..., 1] / np.where(smaller > 0, smaller, 1), 0.0)
 
 
-def match_support(area_pairs: Any, global_matches) -> np.ndarray:
-    """Per area pair, how far the whole-image matches agree with it: ``(both + 1) /
-    (max(in0, in1) + 2)``, where ``in0`` counts the matches whose image-0 point lies in box0,
-    ``in1`` those whose image-1 point lies in box1 and ``both`` those doing both.  About 1
-    when what leaves box0 arrives in box1 (and back); about 0 for boxes on different things;
-    0.5 without evidence (no match in either box)."""
+def support_counts(area_pairs: Any, global_matches) -> np.ndarray:
+    """N x 3 per area pair: ``(both, in0, in1)`` of the whole-image matches, where ``in0``
+    counts those whose image-0 point lies in box0, ``in1`` those whose image-1 point lies in
+    box1 and ``both`` those doing both."""
     parsed = parse_area_pairs([] if area_pairs is None else list(area_pairs))
-    out = np.full(len(parsed), 0.5)
+    out = np.zeros((len(parsed), 3), dtype=np.int64)
     if global_matches is None or len(global_matches) == 0:
         return out
     for i, (b0, b1) in enumerate(parsed):
         in0 = points_inside(global_matches.points0, b0)
         in1 = points_inside(global_matches.points1, b1)
-        out[i] = ((in0 & in1).sum() + 1.0) / (max(in0.sum(), in1.sum()) + 2.0)
+        out[i] = ((in0 & in1).sum(), in0.sum(), in1.sum())
     return out
+
+
+def match_support(area_pairs: Any, global_matches, counts: np.ndarray | None = None) -> np.ndarray:
+    """Per area pair, how far the whole-image matches agree with it: ``(both + 1) /
+    (max(in0, in1) + 2)`` (:func:`support_counts`).  About 1 when what leaves box0 arrives in
+    box1 (and back); about 0 for boxes on different things; 0.5 without evidence (no match
+    in either box).  ``counts``: the counts when already computed."""
+    c = support_counts(area_pairs, global_matches) if counts is None else np.asarray(counts)
+    c = c.reshape(-1, 3).astype(np.float64)
+    return (c[:, 0] + 1.0) / (np.maximum(c[:, 1], c[:, 2]) + 2.0)
+
+
+def support_screen(counts: np.ndarray, min_support: float | None, min_joining: int) -> np.ndarray:
+    """Boolean mask of the area pairs that pass: support >= ``min_support`` and at least
+    ``min_joining`` whole-image matches joining the two boxes (``both``).  ``min_support``
+    None: every pair passes."""
+    c = np.asarray(counts).reshape(-1, 3)
+    if min_support is None:
+        return np.ones(len(c), dtype=bool)
+    return (match_support(None, None, counts=c) >= min_support) & (c[:, 0] >= min_joining)
 
 
 def select_area_pairs(area_pairs: Any, max_areas: int | None, overlap: float,

@@ -16,6 +16,7 @@ from a2pm.geometry import estimate_fundamental, fundamental_from_pose, sampson_d
 from a2pm.image_io import read_image
 from a2pm.point_matchers import Matches, get_matcher
 from a2pm.point_matchers.sift import SIFTMatcher
+from a2pm.pipeline import match_whole
 
 W, H = 640, 480
 
@@ -373,9 +374,13 @@ def test_degenerate_boxes_are_skipped_not_fatal(kitti):
     img0, img1, _ = kitti
     pairs = [KITTI_PAIRS[0], ((300, 100, 300, 200), (300, 100, 340, 200)),
              ((2000, 0, 2100, 100), (0, 0, 50, 50)), ((np.nan, 0, 10, 10), (0, 0, 10, 10))]
-    r = AreaFusion({"max_areas": None, "select_overlap": 1.0})(SIFTMatcher(), img0, img1, pairs)
+    r = AreaFusion({"max_areas": None, "select_overlap": 1.0, "min_support": None})(
+        SIFTMatcher(), img0, img1, pairs)
     assert [a.status for a in r.areas][1:] == ["invalid_box"] * 3
     assert r.areas[0].kept and not r.fallback_used
+    # with the support screen (default) they are not even matched: no match joins them
+    r = AreaFusion({"max_areas": None, "select_overlap": 1.0})(SIFTMatcher(), img0, img1, pairs)
+    assert r.screened == (0,) and len(r.areas) == 1 and r.areas[0].kept
     with pytest.raises(InputError):
         match_area_pairs(SIFTMatcher(), img0, img1, [((0, 0, 10), (0, 0, 10, 10))])
     with pytest.raises(InputError):
@@ -511,6 +516,40 @@ def test_selection_by_whole_image_support_prefers_the_right_pair(scene):
     pairs = [AreaMatch(*wrong, 0.9, "0to1"), AreaMatch(*right, 0.6, "0to1")]
     assert select_area_pairs(pairs, 1, 0.5) == [0]                        # by score: the wrong one
     assert select_area_pairs(pairs, 1, 0.5, match_support(pairs, glob)) == [1]
+
+
+def test_support_screen_drops_the_pairs_the_whole_image_matches_deny(scene):
+    from a2pm.fusion.select import support_counts, support_screen
+    glob = scene.global_matches(n_good=1500, n_bad=0)[0]
+    right = scene.area(GOOD_BOXES[0])[1]
+    wrong = (GOOD_BOXES[0], (400.0, 300.0, 600.0, 470.0))
+    empty = ((0.0, 0.0, 1.0, 1.0), (0.0, 0.0, 1.0, 1.0))
+    counts = support_counts([right, wrong, empty], glob)
+    assert counts[0, 0] > 50 and counts[1, 0] < counts[1, 1] / 10 and (counts[2] == 0).all()
+    assert support_screen(counts, 0.5, 3).tolist() == [True, False, False]   # no evidence: out
+    assert support_screen(counts, 0.5, 0).tolist() == [True, False, True]    # 0.5 without any
+    assert support_screen(counts, None, 3).all()
+    assert support_screen(np.zeros((0, 3)), 0.5, 3).shape == (0,)
+
+
+def test_fusion_matches_no_screened_out_pair_and_says_which_passed(kitti):
+    img0, img1, _ = kitti
+    glob = match_whole(SIFTMatcher(), img0, img1, 640)
+    b0, b1 = KITTI_PAIRS[0]
+    w = img1.shape[1]
+    elsewhere = (w - (b1[2] - b1[0]) - 1, b1[1], w - 1, b1[3])     # box1 moved to the far side
+    pairs = [_Scored(b0, elsewhere, 0.95), _Scored(*KITTI_PAIRS[0], 0.9), _Scored(*KITTI_PAIRS[1], 0.7)]
+    matcher = CountingSIFT()
+    r = AreaFusion({"max_areas": 4})(matcher, img0, img1, pairs, glob)
+    assert r.screened == (1, 2) and len(matcher.batches[0]) == 2
+    assert [a.score for a in r.areas] == [0.9, 0.7] and r.to_dict()["screened"] == [1, 2]
+    off = AreaFusion({"max_areas": 4, "min_support": None, "select_by": "score",
+                      "select_overlap": 1.0})(SIFTMatcher(), img0, img1, pairs, glob)
+    assert off.screened == (0, 1, 2) and len(off.areas) == 3
+    for bad in ({"min_support": 1.5}, {"min_joining": -1}, {"min_support": "high"}):
+        with pytest.raises(ConfigError) as e:
+            AreaFusion(bad)
+        assert e.value.field == next(iter(bad))
 
 
 def test_crops_are_magnified_at_most_max_zoom():
