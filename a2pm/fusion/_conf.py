@@ -55,7 +55,8 @@ default_conf: Mapping[str, Any] = {
     "phi": 3.5,             # paper Table "Area matching": phi = 3.5 best; tau = phi * mean_i d_i
     "consistency": "global",  # choice: consistency of area i = median Sampson distance of its
                             # inliers under F_g, the F of the whole-image matches ("global"; F_g also
-                            # screens the global matches in step 4).  "consensus": F fitted on all
+                            # screens the global matches in step 4; an F_g with no more inliers
+                            # than min_inliers is weak, and the consensus F judges instead).  "consensus": F fitted on all
                             # fitted areas' inliers and the global matches together.  "median":
                             # median over the areas j of the mean Sampson distance of j's inliers
                             # under F_i; "mean" pools all areas' inliers under F_i (SPEC 6 step 3 /

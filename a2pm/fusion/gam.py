@@ -126,14 +126,16 @@ def resolve_global(global_matches: GlobalMatches) -> Matches:
     return g
 
 
-def _consensus(inliers: Sequence[Matches], global_matches: Matches, thr: float):
+def _consensus(inliers: Sequence[Matches], global_matches: Matches, thr: float,
+               min_inliers: int = 8):
     """F fitted on every fitted area's inliers and the whole-image matches together: the
-    geometry most matches agree on, against which each area is judged ("consensus")."""
+    geometry most matches agree on, against which each area is judged ("consensus").
+    None when it has fewer than ``min_inliers`` inliers (or 8)."""
     pooled = _concat(list(inliers) + [global_matches])
     if len(pooled) < 8:
         return None
     F, mask = estimate_fundamental(pooled.points0, pooled.points1, threshold_px=thr)
-    return F if F is not None and mask.sum() >= 8 else None
+    return F if F is not None and mask.sum() >= max(8, min_inliers) else None
 
 
 def call_once(global_matches: GlobalMatches) -> GlobalMatches:
@@ -234,8 +236,13 @@ def geometric_area_matching(area_matches: Sequence[Matches | None], boxes: Seque
         inliers = [inl for _, inl, _ in fits.values()]
         if conf["consistency"] in ("consensus", "global"):
             g = resolve_global(global_matches)
-            consensus = _consensus([] if conf["consistency"] == "global" else inliers, g, thr)
-            if consensus is None and conf["consistency"] == "global":
+            if conf["consistency"] == "global":
+                # F_g is trusted as an area's F is: with more than min_inliers inliers; a
+                # weaker one (a hard pair's few whole-image matches) gives way to the consensus
+                consensus = _consensus([], g, thr, min_inliers + 1)
+                if consensus is None:
+                    consensus = _consensus(inliers, g, thr)
+            else:
                 consensus = _consensus(inliers, g, thr)
         for i, (F, inl, _) in fits.items():
             if consensus is not None:

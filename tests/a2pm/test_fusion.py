@@ -450,6 +450,21 @@ def test_global_consistency_drops_a_wrong_area_that_outnumbers_the_right_ones(sc
     assert 3 in pooled.kept and not set(pooled.kept) >= {0, 1, 2}
 
 
+def test_a_weak_whole_image_f_gives_way_to_the_consensus(scene):
+    """A hard pair: 12 right whole-image matches among 40 random ones.  Their F is no judge;
+    with the areas pooled in, the right areas are kept and the result follows the truth."""
+    ms, boxes = _split([scene.area(b, count=150) for b in GOOD_BOXES])
+    good, bad = scene.global_matches(n_good=12, n_bad=40)
+    glob = Matches(np.concatenate([good.points0, bad.points0]),
+                   np.concatenate([good.points1, bad.points1]),
+                   np.concatenate([good.confidence, bad.confidence]))
+    r = geometric_area_matching(ms, boxes, (H, W), (H, W), glob)
+    assert r.kept == (0, 1, 2) and not r.fallback_used
+    assert np.mean(sampson_distance(scene.F1, r.matches.points0, r.matches.points1) < 2.0) > 0.9
+    from a2pm.fusion.gam import _consensus
+    assert _consensus([], glob, 1.0, 14) is None          # 12 right ones cannot make 14 inliers
+
+
 def test_one_kept_area_collects_global_matches_by_the_whole_image_geometry(scene):
     """A single small area: its own F_i extrapolates badly; F_g screens the global matches."""
     ms, boxes = _split([scene.area((20, 20, 140, 120), count=300)])
