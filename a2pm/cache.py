@@ -11,6 +11,17 @@ Storage
     the index row in a transaction, so readers see the old entry or the new one,
     never half of one; it is safe for several processes and threads at once, and
     it evicts (least recently used) when the store grows past ``size_limit``.
+Shared tier (``redis_url``)
+    With a Redis URL the lookup order is memory, Redis, disk: the blob (the same
+    self-checking format, verified the same way) is written to Redis with a TTL
+    (``redis_ttl_s``) beside the disk, a disk hit that Redis missed is copied up,
+    and the lease of :meth:`Cache.get_or_compute` is taken in Redis (``SET NX EX``),
+    so that no two processes or machines sharing the Redis compute the same key
+    twice.  Redis is bounded by its own ``maxmemory`` with ``allkeys-lru`` (every
+    key here is disposable: see docs/deploy.md).  A Redis that fails or does not
+    answer within ``redis_timeout_s`` counts ``redis_errors`` and reads as a miss;
+    it is then left alone for :attr:`RedisStore.retry_s`, so an outage costs a
+    request at most one timeout and never fails it (:class:`RedisStore`).
 Integrity
     Every stored blob carries a blake2b digest of its body.  A blob whose digest,
     magic or length does not match (a truncated file, flipped bits, an older
@@ -61,6 +72,7 @@ __all__ = [
     "encode_value",
     "decode_value",
     "CorruptEntry",
+    "RedisStore",
 ]
 
 logger = logging.getLogger(__name__)
@@ -298,7 +310,97 @@ class _BytesOnlyDisk(diskcache.Disk):
 
 
 _STAT_NAMES = ("memory_hits", "memory_misses", "disk_hits", "disk_misses", "sets",
-               "corrupt", "errors", "computes", "waits")
+               "corrupt", "errors", "computes", "waits", "redis_hits", "redis_misses",
+               "redis_errors")
+
+
+class RedisStore:
+    """Blobs in a Redis shared by every process and node: ``get`` / ``set`` with a TTL,
+    ``delete``, and leases (``add``: SET NX EX; ``release``: delete if still ours).
+
+    Never raises for Redis: an operation that fails (refused, reset, no answer within
+    ``timeout_s``; redis-py's own retries are off) is logged, passed to ``on_error`` and
+    answers as a miss (``None`` from :meth:`get`, ``None`` from :meth:`add`).  After a
+    failure Redis is skipped for ``retry_s`` seconds (every operation answers "failed" at
+    once), so an outage costs at most one timeout per ``retry_s``; then it is tried again.
+    """
+
+    def __init__(self, url: str, *, prefix: str = "a2pm:cache:",
+                 ttl_s: float = 7 * 86400,  # choice: a collection is matched over days
+                 timeout_s: float = 0.5,  # choice: a LAN round trip is < 1 ms; a blob a few ms
+                 retry_s: float = 5.0, on_error: Callable[[], None] | None = None):
+        import redis
+        from redis.backoff import NoBackoff
+        from redis.retry import Retry
+        if not isinstance(url, str) or not url.startswith(("redis://", "rediss://", "unix://")):
+            raise ConfigError(f"redis_url must look like redis://host:port/db, got {url!r}",
+                              field="redis_url")
+        self.url, self.prefix, self.ttl_s = url, prefix, ttl_s
+        self.timeout_s, self.retry_s, self.on_error = timeout_s, retry_s, on_error
+        try:
+            self._client = redis.Redis.from_url(
+                url, socket_timeout=timeout_s, socket_connect_timeout=timeout_s,
+                retry=Retry(NoBackoff(), 0), health_check_interval=0)
+        except ValueError as exc:
+            raise ConfigError(f"redis_url {url!r}: {exc}", field="redis_url") from None
+        self._errors = (redis.RedisError, OSError)
+        self._down_until = 0.0
+        self._release_script = self._client.register_script(
+            "if redis.call('get', KEYS[1]) == ARGV[1] then "
+            "return redis.call('del', KEYS[1]) else return 0 end")
+
+    def __getstate__(self):
+        return {k: getattr(self, k) for k in ("url", "prefix", "ttl_s", "timeout_s", "retry_s")}
+
+    def __setstate__(self, state):
+        self.__init__(state.pop("url"), **state)
+
+    @property
+    def up(self) -> bool:
+        """False while skipped after a failure."""
+        return time.monotonic() >= self._down_until
+
+    def _call(self, what: str, fn, *args, **kwargs):
+        if not self.up:
+            return _MISSING
+        try:
+            return fn(*args, **kwargs)
+        except self._errors as exc:
+            self._down_until = time.monotonic() + self.retry_s
+            logger.warning("redis %s failed at %s (%s); skipping it for %.0f s", what,
+                           self.url, exc, self.retry_s)
+            if self.on_error is not None:
+                self.on_error()
+            return _MISSING
+
+    def get(self, key: str) -> bytes | None:
+        value = self._call("read", self._client.get, self.prefix + key)
+        return None if value is _MISSING else value
+
+    def set(self, key: str, blob: bytes) -> bool:
+        return self._call("write", self._client.set, self.prefix + key, blob,
+                          ex=max(1, int(self.ttl_s))) is True
+
+    def delete(self, key: str) -> None:
+        self._call("delete", self._client.delete, self.prefix + key)
+
+    def add(self, key: str, token: str, ttl_s: float) -> bool | None:
+        """True: taken; False: someone holds it; None: Redis did not answer."""
+        got = self._call("lease", self._client.set, self.prefix + key, token, nx=True,
+                         px=max(1, int(ttl_s * 1000)))
+        return None if got is _MISSING else bool(got)
+
+    def release(self, key: str, token: str) -> None:
+        self._call("release", self._release_script, keys=[self.prefix + key], args=[token])
+
+    def ping(self) -> bool:
+        return self._call("ping", self._client.ping) is True
+
+    def close(self) -> None:
+        try:
+            self._client.close()
+        except self._errors:
+            pass
 
 
 class NullCache:
@@ -324,6 +426,11 @@ class NullCache:
         with self._lock:
             self._stats["computes"] += 1
         return fn(), False
+
+    def counters(self) -> dict:
+        """The hit / miss / error counters of this process (cheap: no store access)."""
+        with self._lock:
+            return dict(self._stats)
 
     def stats(self) -> dict:
         with self._lock:
@@ -369,7 +476,10 @@ class Cache(NullCache):
                  poll_seconds: float = 0.05,
                  disk_min_file_size: int = 2 ** 15,  # diskcache default: smaller values inline
                  timeout: float = 30.0,
-                 trusted_modules: Iterable[str] = ("a2pm",)):
+                 trusted_modules: Iterable[str] = ("a2pm",),
+                 redis_url: str | None = None,
+                 redis_ttl_s: float | None = None,
+                 redis_timeout_s: float | None = None):
         super().__init__()
         for name, value in (("size_limit", size_limit), ("memory_items", memory_items),
                             ("memory_bytes", memory_bytes), ("disk_min_file_size",
@@ -391,13 +501,23 @@ class Cache(NullCache):
         self.disk_min_file_size = disk_min_file_size
         self.timeout = float(timeout)
         self.trusted_modules = tuple(trusted_modules)
+        self.redis_url, self.redis_ttl_s, self.redis_timeout_s = (redis_url, redis_ttl_s,
+                                                                   redis_timeout_s)
         self._memory: OrderedDict[str, tuple[Any, int]] = OrderedDict()
         self._memory_used = 0
         self._store = self._open()
+        self._redis = self._open_redis()
 
     @classmethod
     def disabled(cls) -> NullCache:
         return NullCache()
+
+    def _open_redis(self) -> RedisStore | None:
+        if not self.redis_url:
+            return None
+        extra = {k: v for k, v in (("ttl_s", self.redis_ttl_s),
+                                   ("timeout_s", self.redis_timeout_s)) if v is not None}
+        return RedisStore(self.redis_url, on_error=lambda: self._count("redis_errors"), **extra)
 
     def _open(self):
         try:
@@ -414,7 +534,8 @@ class Cache(NullCache):
     def __getstate__(self):
         return {k: getattr(self, k) for k in (
             "directory", "size_limit", "memory_items", "memory_bytes", "lease_seconds",
-            "poll_seconds", "disk_min_file_size", "timeout", "trusted_modules")}
+            "poll_seconds", "disk_min_file_size", "timeout", "trusted_modules", "redis_url",
+            "redis_ttl_s", "redis_timeout_s")}
 
     def __setstate__(self, state):
         NullCache.__init__(self)
@@ -422,6 +543,7 @@ class Cache(NullCache):
         self._memory = OrderedDict()
         self._memory_used = 0
         self._store = self._open()
+        self._redis = self._open_redis()
 
     # -- helpers
     def _count(self, name: str, n: int = 1) -> None:
@@ -464,6 +586,19 @@ class Cache(NullCache):
                     self._store.delete(key)
         self._store_call("drop", drop)
 
+    def _decoded(self, key: str, blob: Any, where: str) -> Any:
+        """The value of a stored blob, or _MISSING when it fails its check (then dropped)."""
+        try:
+            return decode_value(blob, self.trusted_modules)
+        except CorruptEntry as exc:
+            logger.warning("cache entry %s in %s is corrupt (%s); dropping it", key, where, exc)
+            self._count("corrupt")
+            if where == "redis":
+                self._redis.delete(key)
+            else:
+                self._drop_if_corrupt(key)
+            return _MISSING
+
     def _lookup(self, key: str, record: bool = True) -> Any:
         """The value or _MISSING; ``record=False`` (a poll) leaves hit/miss counters alone."""
         with self._lock:
@@ -475,23 +610,22 @@ class Cache(NullCache):
                 return item[0]
             if record:
                 self._stats["memory_misses"] += 1
+        if self._redis is not None:
+            blob = self._redis.get(key)
+            value = _MISSING if blob is None else self._decoded(key, blob, "redis")
+            if record:
+                self._count("redis_misses" if value is _MISSING else "redis_hits")
+            if value is not _MISSING:
+                self._remember(key, value, len(blob))
+                return value
         blob = self._store_call("read", self._store.get, key, default=_MISSING)
-        if blob is _MISSING:
-            if record:
-                self._count("disk_misses")
-            return _MISSING
-        try:
-            value = decode_value(blob, self.trusted_modules)
-        except CorruptEntry as exc:
-            logger.warning("cache entry %s in %s is corrupt (%s); dropping it", key,
-                           self.directory, exc)
-            self._count("corrupt")
-            if record:
-                self._count("disk_misses")
-            self._drop_if_corrupt(key)
-            return _MISSING
+        value = _MISSING if blob is _MISSING else self._decoded(key, blob, str(self.directory))
         if record:
-            self._count("disk_hits")
+            self._count("disk_misses" if value is _MISSING else "disk_hits")
+        if value is _MISSING:
+            return _MISSING
+        if self._redis is not None:  # Redis lost it (evicted, expired, down): share it again
+            self._redis.set(key, blob)
         self._remember(key, value, len(blob))
         return value
 
@@ -510,6 +644,8 @@ class Cache(NullCache):
         stored = decode_value(blob, self.trusted_modules)
         self._count("sets")
         self._store_call("write", self._store.set, key, blob, retry=True)
+        if self._redis is not None:
+            self._redis.set(key, blob)
         self._remember(key, stored, len(blob))
         return stored
 
@@ -523,6 +659,10 @@ class Cache(NullCache):
     def _acquire(self, key: str, token: str) -> bool:
         if self.lease_seconds <= 0:
             return True
+        if self._redis is not None:  # one lease for every node; the disk's if Redis is down
+            shared = self._redis.add(_LEASE_PREFIX + key, token, self.lease_seconds)
+            if shared is not None:
+                return shared
         got = self._store_call("lease", self._store.add, _LEASE_PREFIX + key, token,
                                expire=self.lease_seconds, retry=True)
         return got is not False  # a broken store must not make everyone wait
@@ -530,6 +670,8 @@ class Cache(NullCache):
     def _release(self, key: str, token: str) -> None:
         if self.lease_seconds <= 0:
             return
+        if self._redis is not None:
+            self._redis.release(_LEASE_PREFIX + key, token)
 
         def release():
             with self._store.transact(retry=True):
@@ -625,3 +767,5 @@ class Cache(NullCache):
 
     def close(self) -> None:
         self._store_call("close", self._store.close)
+        if self._redis is not None:
+            self._redis.close()

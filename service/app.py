@@ -1,7 +1,8 @@
 """The FastAPI application: ``create_app(settings)``.
 
-Routes are in :mod:`service.routes`; this module wires the worker pool, the image
-store, the metrics, the body limit and the one error shape
+Routes are in :mod:`service.routes`; this module wires the engine (the worker pool, or
+the Ray Serve replicas: :mod:`service.engine`), the image store, the metrics, the body
+limit and the one error shape
 ``{"error": {"code", "message", "field"}}`` for every failure.
 """
 
@@ -22,10 +23,10 @@ from a2pm import __version__
 from a2pm.errors import A2PMError
 
 from .errors import ServiceError, error_body, from_library
-from .images import ImageStore
+from .engine import Engine
+from .images import image_store
 from .limits import Admission, BodyLimit
 from .metrics import Metrics
-from .pool import WorkerPool
 from .settings import Settings
 
 __all__ = ["create_app"]
@@ -91,22 +92,28 @@ def _limits_text() -> str:
             f"image of at least 1x1 pixel is matched (possibly with no matches).")
 
 
-def create_app(settings: Settings | None = None, start_pool: bool = True) -> FastAPI:
-    """The app; ``start_pool=False`` builds it without workers (OpenAPI generation)."""
+def create_app(settings: Settings | None = None, start_pool: bool = True,
+               engine: Engine | None = None) -> FastAPI:
+    """The app; ``start_pool=False`` builds it without workers (OpenAPI generation).
+
+    ``engine``: what runs the jobs (default: the embedded :class:`service.pool.WorkerPool`;
+    the Ray Serve ingress passes a :class:`service.ray.engine.RayEngine`)."""
     settings = settings or Settings()
-    pool = WorkerPool(settings)
-    metrics = Metrics(pool)
+    if engine is None:
+        from .pool import WorkerPool
+        engine = WorkerPool(settings)
+    metrics = Metrics(engine)
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
         app.state.decode_slots = asyncio.Semaphore(settings.decode_threads)
         if start_pool:
-            pool.start()
+            engine.start()
         try:
             yield
         finally:
             if start_pool:
-                await pool.shutdown()
+                await engine.shutdown()
 
     app = FastAPI(
         title="a2pm",
@@ -122,9 +129,9 @@ def create_app(settings: Settings | None = None, start_pool: bool = True) -> Fas
                      "max_part_size": settings.max_body_bytes},
     )
     app.state.settings = settings
-    app.state.pool = pool
+    app.state.engine = engine
     app.state.metrics = metrics
-    app.state.images = ImageStore(settings.image_store_bytes)
+    app.state.images = image_store(settings, on_error=lambda: metrics.store_error("images"))
 
     @app.exception_handler(ServiceError)
     async def _service_error(request: Request, exc: ServiceError):
@@ -176,7 +183,7 @@ def create_app(settings: Settings | None = None, start_pool: bool = True) -> Fas
 
     from .routes import router
     app.include_router(router)
-    app.add_middleware(Admission, pool=pool, paths=WORKER_ROUTES)
+    app.add_middleware(Admission, engine=engine, paths=WORKER_ROUTES)
     app.add_middleware(BodyLimit, max_bytes=settings.max_body_bytes)
     app.add_middleware(_RequestMetrics, metrics=metrics)
     return app

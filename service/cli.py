@@ -47,7 +47,10 @@ def cmd_serve(args) -> int:
 
     from .settings import Settings
     overrides = {k: v for k, v in (("host", args.host), ("port", args.port),
-                                   ("workers", args.workers)) if v is not None}
+                                   ("workers", args.workers), ("engine", args.engine),
+                                   ("ray_address", args.address),
+                                   ("ray_min_replicas", args.replicas),
+                                   ("ray_max_replicas", args.replicas)) if v is not None}
     try:
         settings = Settings(**overrides)
     except ValidationError as exc:
@@ -60,14 +63,29 @@ def cmd_serve(args) -> int:
         if value is not None and value not in available_matchers():
             raise ConfigError(f"setting {name} (A2PM_{name.upper()}): unknown matcher {value!r}; "
                               f"allowed: {', '.join(available_matchers())}", field=name)
+    if settings.engine == "ray":
+        if settings.ray_max_replicas < settings.ray_min_replicas:
+            raise ConfigError("setting ray_max_replicas (A2PM_RAY_MAX_REPLICAS) is less than "
+                              "ray_min_replicas", field="ray_max_replicas")
+        try:
+            from .ray.run import serve_ray
+        except ImportError as exc:
+            raise ConfigError(f"--engine ray needs Ray Serve: pip install 'a2pm[ray]' ({exc})",
+                              field="engine") from None
+        serve_ray(settings)
+        return 0
     serve(settings)
     return 0
 
 
 def cmd_bench_service(args) -> int:
-    from .bench import bench_service, print_report
-    out = bench_service(data=args.data, requests=args.requests, workers=args.workers,
-                        area=args.area, matcher=args.matcher, size=args.size)
+    from .bench import bench_service, bench_service_ray, print_report
+    if args.engine == "ray":
+        out = bench_service_ray(data=args.data, requests=args.requests, replicas=args.replicas,
+                                area=args.area, matcher=args.matcher, size=args.size)
+    else:
+        out = bench_service(data=args.data, requests=args.requests, workers=args.workers,
+                            area=args.area, matcher=args.matcher, size=args.size)
     print_report(out)
     if args.json:
         from a2pm.eval.cli import write_json_atomic
@@ -98,6 +116,18 @@ def cmd_bench_soak(args) -> int:
                      seed=args.seed)
     _write(out, args.json)
     return 0 if out["ok"] else 1
+
+
+def _replica_list(text: str) -> tuple[int, ...]:
+    import argparse
+    try:
+        values = tuple(int(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be positive integers separated by commas, "
+                                         f"got {text!r}") from None
+    if not values or min(values) < 1:
+        raise argparse.ArgumentTypeError(f"must be positive integers, got {text!r}")
+    return values
 
 
 def _positive_float(text: str) -> float:
@@ -146,6 +176,15 @@ def register(commands, bench) -> None:
     p.add_argument("--port", type=_port, default=None, help="port (default 8000, A2PM_PORT)")
     p.add_argument("--workers", type=positive_int, default=None,
                    help="worker processes (default: the number of cores, A2PM_WORKERS)")
+    p.add_argument("--engine", choices=("embedded", "ray"), default=None,
+                   help="embedded: worker processes here (default); ray: Ray Serve replicas "
+                        "(A2PM_ENGINE; docs/deploy.md)")
+    p.add_argument("--address", default=None,
+                   help="engine ray: the cluster (auto, ray://host:10001; default: start a "
+                        "local one; A2PM_RAY_ADDRESS)")
+    p.add_argument("--replicas", type=positive_int, default=None,
+                   help="engine ray: matcher replicas (fixed; autoscaling: "
+                        "A2PM_RAY_MIN_REPLICAS < A2PM_RAY_MAX_REPLICAS)")
     p.set_defaults(func=cmd_serve)
 
     b = bench.add_parser("service", help="latency and throughput of the service against the "
@@ -157,6 +196,10 @@ def register(commands, bench) -> None:
     b.add_argument("--area", default=None, help="default: the service's default (dmesa)")
     b.add_argument("--matcher", default=None, help="default: the service's default (xfeat_star)")
     b.add_argument("--size", type=positive_int, default=None, help="default: the service's (640)")
+    b.add_argument("--engine", choices=("embedded", "ray"), default="embedded",
+                   help="ray: Ray Serve at each --replicas against the embedded pool (1 worker)")
+    b.add_argument("--replicas", type=_replica_list, default=(1, 2),
+                   help="engine ray: matcher replica counts, comma-separated (default 1,2)")
     b.add_argument("--json", metavar="OUT")
     b.set_defaults(func=cmd_bench_service)
     _register_stress(bench)

@@ -9,6 +9,10 @@ is refused (413) before any pixel is decoded; the decoded size is checked again.
 Uploaded images are kept decoded, in memory, least recently used first out, up to
 ``image_store_bytes``; their id is the content hash of the decoded pixels
 (:func:`a2pm.cache.content_key`), so the same picture uploaded twice has one id.
+With ``A2PM_REDIS_URL`` (:class:`SharedImageStore`) they are also put in Redis, in the
+cache's self-checking blob format with the cache's TTL, so that an image uploaded
+through one process or node is matched by id on any other; a Redis that fails is
+counted and skipped (the local copy still answers).
 """
 
 from __future__ import annotations
@@ -19,13 +23,14 @@ from collections import OrderedDict
 
 import numpy as np
 
-from a2pm.cache import content_key
+from a2pm.cache import CorruptEntry, RedisStore, content_key, decode_value, encode_value
 from a2pm.errors import InputError
 from a2pm.image_io import decode_image
 
 from .errors import InvalidInput, PayloadTooLarge, UnsupportedMedia
 
-__all__ = ["decode_upload", "header_size", "image_id", "ImageStore"]
+__all__ = ["decode_upload", "header_size", "image_id", "ImageStore", "SharedImageStore",
+           "image_store"]
 
 ALLOWED = "JPEG, PNG, WebP, TIFF, BMP, PNM"
 
@@ -111,3 +116,44 @@ class ImageStore:
     @property
     def nbytes(self) -> int:
         return self._bytes
+
+
+class SharedImageStore(ImageStore):
+    """The local LRU in front of Redis (``a2pm:image:<id>``); ``on_error()`` per failure."""
+
+    def __init__(self, max_bytes: int, redis_url: str, ttl_s: float, timeout_s: float,
+                 on_error=None):
+        super().__init__(max_bytes)
+        self.redis = RedisStore(redis_url, prefix="a2pm:image:", ttl_s=ttl_s, timeout_s=timeout_s,
+                                on_error=on_error)
+
+    def put(self, image: np.ndarray) -> str:
+        key = super().put(image)
+        self.redis.set(key, encode_value(image))
+        return key
+
+    def get(self, key: str) -> np.ndarray | None:
+        image = super().get(key)
+        if image is not None:
+            return image
+        blob = self.redis.get(key)
+        if blob is None:
+            return None
+        try:
+            image = decode_value(blob, trusted_modules=())
+        except CorruptEntry:
+            self.redis.delete(key)
+            return None
+        if not isinstance(image, np.ndarray) or image_id(image) != key:
+            self.redis.delete(key)  # not what this id names: never answer it
+            return None
+        super().put(image.copy())
+        return image
+
+
+def image_store(settings, on_error=None) -> ImageStore:
+    """The store the settings ask for: shared through Redis when ``redis_url`` is set."""
+    if settings.redis_url:
+        return SharedImageStore(settings.image_store_bytes, settings.redis_url,
+                                settings.redis_ttl_s, settings.redis_timeout_s, on_error)
+    return ImageStore(settings.image_store_bytes)

@@ -29,20 +29,21 @@ class ServerProcess:
     """``a2pm serve --port P --workers N`` with extra ``A2PM_*`` environment; ready on enter."""
 
     def __init__(self, workers: int = 1, env: dict | None = None, ready_timeout_s: float = 300.0,
-                 log_path: str | os.PathLike | None = None):
+                 log_path: str | os.PathLike | None = None, args: list[str] | None = None):
         self.port = free_port()
         self.url = f"http://127.0.0.1:{self.port}"
         self.workers = workers
         self.env = {**os.environ, "OMP_WAIT_POLICY": "PASSIVE", **(env or {})}
         self.ready_timeout_s = ready_timeout_s
         self.log_path = Path(log_path) if log_path else None
+        self.args = list(args or [])  # more `a2pm serve` options (e.g. --engine ray)
         self.proc: subprocess.Popen | None = None
 
     def start(self) -> "ServerProcess":
         out = open(self.log_path, "wb") if self.log_path else subprocess.DEVNULL
         self.proc = subprocess.Popen(
             [sys.executable, "-c", "import sys; from a2pm.cli import main; sys.exit(main())",
-             "serve", "--port", str(self.port), "--workers", str(self.workers)],
+             "serve", "--port", str(self.port), "--workers", str(self.workers), *self.args],
             env=self.env, stdout=out, stderr=subprocess.STDOUT if self.log_path else subprocess.DEVNULL)
         self.wait_ready()
         return self

@@ -5,7 +5,7 @@ the body is read; a body without one (chunked) is counted as it streams and cut
 off with :class:`BodyTooLarge` the moment it passes the limit.
 
 :class:`Admission` decides, from the request line alone, whether a request that
-needs a worker gets a place (:meth:`service.pool.WorkerPool.admit`): one that does
+needs a worker gets a place (:meth:`service.engine.Engine.admit`): one that does
 not is answered 503 with ``Retry-After`` before its body (its images) is read or
 decoded; one that does holds its place until its answer is sent.
 """
@@ -37,24 +37,24 @@ async def send_error(send, err: ServiceError, headers: dict | None = None) -> No
 class Admission:
     """Admit ``POST`` requests to ``paths`` (those that run on a worker) before their body is read.
 
-    ``pool.admit()`` answers None (admitted: ``scope["state"]["admitted"]`` is set, and the
+    ``engine.admit()`` answers None (admitted: ``scope["state"]["admitted"]`` is set, and the
     place is given back when the app returns) or the error to send at once (503).
     """
 
-    def __init__(self, app, pool, paths: tuple[str, ...]):
-        self.app, self.pool, self.paths = app, pool, frozenset(paths)
+    def __init__(self, app, engine, paths: tuple[str, ...]):
+        self.app, self.engine, self.paths = app, engine, frozenset(paths)
 
     async def __call__(self, scope, receive, send):
         if scope["type"] != "http" or scope["method"] != "POST" or scope["path"] not in self.paths:
             return await self.app(scope, receive, send)
-        refusal = self.pool.admit()
+        refusal = self.engine.admit()
         if refusal is not None:
             return await send_error(send, refusal)
         scope.setdefault("state", {})["admitted"] = True
         try:
             await self.app(scope, receive, send)
         finally:
-            self.pool.release()
+            self.engine.release()
 
 
 class BodyLimit:

@@ -3,7 +3,10 @@
 ``a2pm_requests_total{route,status}``, ``a2pm_request_seconds{route}``,
 ``a2pm_stage_seconds{stage}`` (pipeline stages and queue / decode), ``a2pm_queue_depth``,
 ``a2pm_inflight``, ``a2pm_workers_ready``, ``a2pm_worker_restarts_total``,
-``a2pm_cache_lookups_total{product,result}`` and ``a2pm_cache_hit_ratio``.
+``a2pm_cache_lookups_total{product,result}``, ``a2pm_cache_hit_ratio``,
+``a2pm_cache_tier_hits_total{tier}`` (memory, redis, disk: where the hits were found),
+``a2pm_store_errors_total{store,part}`` (a shared store that failed: the request went on
+without it) and ``a2pm_engine_info{engine}``.  The names are the same under both engines.
 """
 
 from __future__ import annotations
@@ -17,7 +20,7 @@ _BUCKETS = (0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1, 2, 4, 8, 16, 32, 64, 12
 
 
 class Metrics:
-    def __init__(self, pool=None):
+    def __init__(self, engine=None):
         r = self.registry = CollectorRegistry()
         self.requests = Counter("a2pm_requests", "HTTP requests by route and status",
                                 ["route", "status"], registry=r)
@@ -28,17 +31,24 @@ class Metrics:
         self.cache = Counter("a2pm_cache_lookups", "per-image cache lookups", ["product", "result"],
                              registry=r)
         self.restarts = Counter("a2pm_worker_restarts", "workers replaced after dying", registry=r)
+        self.tiers = Counter("a2pm_cache_tier_hits", "per-image cache hits by the tier that "
+                             "answered", ["tier"], registry=r)
+        self.store_errors = Counter("a2pm_store_errors", "failed operations of a shared store "
+                                    "(the request went on without it)", ["store", "part"],
+                                    registry=r)
         self._hits = self._lookups = 0
         Gauge("a2pm_cache_hit_ratio", "cached products found / looked up (since start)",
               registry=r).set_function(lambda: self._hits / self._lookups if self._lookups else 0.0)
-        if pool is not None:
+        if engine is not None:
             Gauge("a2pm_queue_depth", "admitted requests waiting for a worker",
-                  registry=r).set_function(lambda: pool.queued)
+                  registry=r).set_function(lambda: engine.queued)
             Gauge("a2pm_inflight", "admitted requests (waiting or running)",
-                  registry=r).set_function(lambda: pool.admitted)
-            Gauge("a2pm_workers_ready", "workers up and warmed",
-                  registry=r).set_function(lambda: pool.ready_workers)
-            pool.on_restart = self.restarts.inc
+                  registry=r).set_function(lambda: engine.admitted)
+            Gauge("a2pm_workers_ready", "workers (replicas) up and warmed",
+                  registry=r).set_function(lambda: engine.ready_workers)
+            Gauge("a2pm_engine_info", "the engine running the jobs", ["engine"],
+                  registry=r).labels(engine=engine.kind).set(1)
+            engine.on_restart = self.restarts.inc
 
     def observe_request(self, route: str, status: int, seconds: float) -> None:
         self.requests.labels(route=route, status=str(status)).inc()
@@ -54,6 +64,17 @@ class Metrics:
             self.cache.labels(product=product, result="hit" if hit else "miss").inc()
             self._lookups += 1
             self._hits += bool(hit)
+
+    def observe_tiers(self, tiers: dict) -> None:
+        """A job's cache counters (:data:`service.worker.TIER_COUNTERS`, their change)."""
+        for tier in ("memory", "redis", "disk"):
+            if tiers.get(f"{tier}_hits"):
+                self.tiers.labels(tier=tier).inc(tiers[f"{tier}_hits"])
+        if tiers.get("redis_errors"):
+            self.store_error("cache", tiers["redis_errors"])
+
+    def store_error(self, part: str, n: int = 1) -> None:
+        self.store_errors.labels(store="redis", part=part).inc(n)
 
     def render(self) -> bytes:
         return generate_latest(self.registry)

@@ -20,8 +20,8 @@ import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 
-from .errors import (DeadlineExceeded, Internal, NotReady, Overloaded, WorkerDied,
-                     from_library)
+from .engine import Engine
+from .errors import DeadlineExceeded, Internal, WorkerDied, from_library
 from .settings import Settings
 from .worker import worker_main
 
@@ -101,13 +101,14 @@ class _Worker:
         self.conn.close()
 
 
-class WorkerPool:
+class WorkerPool(Engine):
     """``await pool.run(op, payload, deadline)``; ``deadline`` is a ``time.monotonic()`` instant."""
 
+    kind = "embedded"
+
     def __init__(self, settings: Settings, start_timeout_s: float = 600.0):
-        self.settings = settings
+        super().__init__(settings)
         self.size = settings.workers
-        self.capacity = settings.workers + settings.queue_size
         self.start_timeout_s = start_timeout_s
         self._ctx = mp.get_context("spawn")
         self._worker_settings = {**settings.model_dump(), "cache_dir": str(settings.resolved_cache_dir())}
@@ -117,13 +118,11 @@ class WorkerPool:
         self._idle: asyncio.Queue | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
         self._lock = threading.Lock()
-        self.admitted = 0
-        self.busy = 0
         self.restarts = 0
-        self.started = False       # every worker came up once
-        self.draining = False
-        self.start_error: str | None = None
-        self.on_restart = None     # callback(), for the metrics
+
+    @property
+    def capacity(self) -> int:
+        return self.settings.workers + self.settings.queue_size
 
     # ------------------------------------------------------------------ life cycle
     def start(self) -> None:
@@ -190,15 +189,6 @@ class WorkerPool:
         with self._lock:
             return sum(1 for w in self._workers if w is not None and w.info is not None and w.alive())
 
-    @property
-    def ready(self) -> bool:
-        return self.started and not self.draining and self.ready_workers > 0
-
-    @property
-    def queued(self) -> int:
-        """Admitted requests that wait for a worker."""
-        return max(0, self.admitted - self.busy)
-
     def describe(self) -> list[dict]:
         with self._lock:
             workers = list(self._workers)
@@ -243,22 +233,12 @@ class WorkerPool:
         self._give_back(w)
         return result
 
-    def admit(self) -> NotReady | Overloaded | None:
-        """Take a place for one request (None: admitted, give it back with :meth:`release`),
-        or the error to answer at once: draining, not started, or every place taken."""
-        if self.draining:
-            return NotReady("the service is shutting down", headers={"Retry-After": "5"})
-        if self._idle is None:
-            return NotReady("the workers are starting", headers={"Retry-After": "5"})
-        if self.admitted >= self.capacity:
-            return Overloaded(f"all {self.size} workers are busy and the queue of "
-                              f"{self.settings.queue_size} is full; retry later",
-                              headers={"Retry-After": str(self.settings.retry_after_s)})
-        self.admitted += 1
-        return None
+    def accepting(self) -> bool:
+        return self._idle is not None
 
-    def release(self) -> None:
-        self.admitted -= 1
+    def overload_message(self) -> str:
+        return (f"all {self.size} workers are busy and the queue of "
+                f"{self.settings.queue_size} is full; retry later")
 
     async def run(self, op: str, payload, deadline: float, admitted: bool = False) -> dict:
         """Run one job on a worker; returns the worker's result dict or raises a ServiceError.

@@ -133,7 +133,7 @@ async def _image(request: Request, upload: UploadFile | None, image_id: str | No
     if upload is not None:
         return await _read(upload, side, request), None
     if image_id:
-        image = request.app.state.images.get(image_id)
+        image = await run_in_threadpool(request.app.state.images.get, image_id)
         if image is None:
             raise NotFound(f"{side}_id: no uploaded image has the id {image_id!r} (upload it with "
                            "POST /v1/images; the store keeps the most recently used ones)",
@@ -187,9 +187,8 @@ async def match(request: Request,
     a, id0 = await _image(request, image0, image0_id, "image0")
     b, id1 = await _image(request, image1, image1_id, "image1")
     decode_s = time.monotonic() - t0
-    pool = request.app.state.pool
     t_submit = time.monotonic()
-    out = await pool.run("match", {"image0": a, "image1": b, "options": kwargs},
+    out = await request.app.state.engine.run("match", {"image0": a, "image1": b, "options": kwargs},
                          _deadline(request, opts.timeout_s), admitted=_admitted(request))
     roundtrip = time.monotonic() - t_submit
     metrics = request.app.state.metrics
@@ -197,6 +196,7 @@ async def match(request: Request,
     timings.update(decode=decode_s, queue=max(0.0, roundtrip - timings.get("pipeline", 0.0)))
     metrics.observe_stages(timings)
     metrics.observe_cache(out["cache_hits"])
+    metrics.observe_tiers(out.get("cache_tiers", {}))
     pose = out["pose"]
     mask = pose["inlier_mask"]
     body = {
@@ -242,12 +242,13 @@ async def upload(request: Request,
     if area not in AREAS:
         raise InvalidOption(f"area must be one of {', '.join(AREAS)}, got {area!r}", field="area")
     img = await _read(image, "image", request)
-    key = request.app.state.images.put(img)
-    out = await request.app.state.pool.run("prepare", {"image": img, "area": area},
-                                           _deadline(request), admitted=_admitted(request))
+    key = await run_in_threadpool(request.app.state.images.put, img)  # Redis: a round trip
+    out = await request.app.state.engine.run("prepare", {"image": img, "area": area},
+                                             _deadline(request), admitted=_admitted(request))
     request.app.state.metrics.observe_cache(out["cache_hits"])
+    request.app.state.metrics.observe_tiers(out.get("cache_tiers", {}))
     return JSONResponse({**_meta(img, key), "area": area, "cache_hits": out["cache_hits"],
-                         "seconds": time.monotonic() - t0})
+                         "seconds": time.monotonic() - t0, "worker_pid": out.get("pid")})
 
 
 def limits(s) -> dict:
@@ -266,14 +267,15 @@ def limits(s) -> dict:
             dependencies=[Depends(require_key)], summary="Matchers, area methods, limits, versions")
 async def info(request: Request):
     s = request.app.state.settings
-    pool = request.app.state.pool
+    engine = request.app.state.engine
     import a2pm
     return {"matchers": list(MATCHERS), "area_methods": list(AREAS),
             "defaults": {"area": s.area, "matcher": s.matcher, "size": s.size,
                          "estimator": s.estimator},
             "limits": limits(s),
-            "versions": {"a2pm": a2pm.__version__, **pool.versions()},
-            "workers": pool.describe(), "coordinates": COORDINATES, "auth": bool(s.api_key)}
+            "versions": {"a2pm": a2pm.__version__, **engine.versions()},
+            "workers": engine.describe(), "coordinates": COORDINATES, "auth": bool(s.api_key),
+            "engine": engine.kind, "shared_store": "redis" if s.redis_url else None}
 
 
 @router.get("/livez", response_model=HealthResponse, summary="Liveness: the process answers")
@@ -284,12 +286,13 @@ async def livez():
 @router.get("/readyz", response_model=HealthResponse, responses={503: {"model": ErrorResponse}},
             summary="Readiness: workers up with models loaded and warmed, not draining")
 async def readyz(request: Request):
-    pool = request.app.state.pool
-    body = {"workers": pool.size, "workers_ready": pool.ready_workers, "draining": pool.draining}
-    if pool.ready:
+    engine = request.app.state.engine
+    body = {"workers": engine.size, "workers_ready": engine.ready_workers,
+            "draining": engine.draining, "engine": engine.kind}
+    if engine.ready:
         return {"status": "ready", **body}
-    why = ("draining" if pool.draining else pool.start_error or
-           f"{pool.ready_workers} of {pool.size} workers ready")
+    why = ("draining" if engine.draining else engine.start_error or
+           f"{engine.ready_workers} of {engine.size} workers ready")
     return JSONResponse({**error_body(NotReady.code, f"not ready: {why}"), **body}, status_code=503,
                         headers={"Retry-After": "1"})
 

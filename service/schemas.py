@@ -184,6 +184,8 @@ class ImageResponse(ImageMeta):
     area: str = Field(description="area method whose per-image products were computed")
     cache_hits: dict[str, bool] = Field(description="which products were cached already")
     seconds: float
+    worker_pid: int | None = Field(None, description="process id of the worker (replica) "
+                                                     "that prepared the image")
 
 
 class WorkerOut(BaseModel):
@@ -195,6 +197,9 @@ class WorkerOut(BaseModel):
     threads: int
     warmup_s: float | None = Field(None, description="seconds the warm-up match took")
     warmup_error: str | None = Field(None, description="why the warm-up match failed, if it did")
+    node: str | None = Field(None, description="engine ray: the node's address")
+    replica_id: str | None = Field(None, description="engine ray: Serve's replica id")
+    state: str | None = Field(None, description="engine ray: Serve's replica state")
 
 
 class InfoResponse(BaseModel):
@@ -206,6 +211,10 @@ class InfoResponse(BaseModel):
     workers: list[WorkerOut]
     coordinates: str
     auth: bool = Field(description="whether /v1/* needs the X-API-Key header")
+    engine: str = Field("embedded", description="what runs the jobs: embedded (worker "
+                                                "processes) or ray (Ray Serve replicas)")
+    shared_store: str | None = Field(None, description="redis when images and per-image "
+                                                       "products are shared through Redis")
 
 
 class HealthResponse(BaseModel):
@@ -213,4 +222,5 @@ class HealthResponse(BaseModel):
     workers: int = 0
     workers_ready: int = 0
     draining: bool = False
+    engine: str | None = None
     detail: str | None = None

@@ -83,6 +83,33 @@ class Settings(BaseSettings):
     warmup_area: Literal["dmesa", "mesa", "none"] | None = Field(
         None, description="area method of the warm-up match (default: the default area)")
     warmup_matcher: str | None = Field(None, description="matcher of the warm-up (default: the default)")
+    engine: Literal["embedded", "ray"] = Field(
+        "embedded", description="what runs the jobs: embedded (worker processes of this machine) "
+                                "or ray (the replicas of a Ray Serve deployment: service/ray)")
+    redis_url: str | None = Field(None, description="redis://host:port/db: uploaded images and "
+                                                    "per-image products shared by every process "
+                                                    "and node (memory, Redis, disk); unset: local")
+    redis_ttl_s: int = Field(7 * 86400, ge=1, description="choice: TTL of what is put in Redis "
+                                                          "(a week: a collection is matched over "
+                                                          "days; maxmemory evicts LRU before)")
+    redis_timeout_s: float = Field(0.5, gt=0, le=30,
+                                   description="choice: a Redis operation that takes longer "
+                                               "fails (counted, computed without it)")
+    ray_address: str | None = Field(None, description="engine ray: the cluster to join (auto, "
+                                                      "ray://host:10001, host:6379); unset: "
+                                                      "start a local one")
+    ray_min_replicas: int = Field(1, ge=1, le=1000, description="engine ray: matcher replicas "
+                                                                "at least")
+    ray_max_replicas: int = Field(1, ge=1, le=1000,
+                                  description="engine ray: matcher replicas at most; above "
+                                              "ray_min_replicas Serve autoscales between them")
+    ray_target_ongoing_requests: float = Field(
+        1.0, gt=0, description="choice: autoscaling target per replica (one job at a time)")
+    ray_replica_cpus: float = Field(1.0, gt=0, description="engine ray: num_cpus of a matcher "
+                                                           "replica; its torch threads follow")
+    ray_max_ongoing_requests: int = Field(
+        1, ge=1, description="choice: jobs a replica runs at once (one: its Pipeline uses its "
+                             "cores for one match); queue_size is max_queued_requests")
     drain_s: float = Field(60.0, ge=0, description="choice: on shutdown, wait this long for in-flight work")
     log_level: str = Field("warning", description="uvicorn log level")
 

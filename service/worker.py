@@ -4,7 +4,8 @@ Started by :class:`service.pool.WorkerPool` with the ``spawn`` context.  It talk
 over one duplex pipe: it sends ``("ready", info)`` once warmed up, then answers
 each job ``(op, payload)`` with ``("ok", result)`` or ``("error", error dict)``.
 Jobs: ``match`` (two decoded images + options), ``prepare`` (one image's cached
-products for an area method), ``stop``.  Images arrive as uint8 numpy arrays
+products for an area method), ``stop``; :func:`build_pipeline` and :func:`run_job` are
+also what a replica of the Ray engine runs (:mod:`service.ray.deployments`).  Images arrive as uint8 numpy arrays
 (HxW or HxWx3 RGB); every coordinate sent back is in their pixels.
 """
 
@@ -14,7 +15,7 @@ import os
 import time
 import traceback
 
-__all__ = ["worker_main", "warmup_images"]
+__all__ = ["worker_main", "warmup_images", "build_pipeline", "run_job", "setup_threads"]
 
 
 def warmup_images():
@@ -77,7 +78,7 @@ def _run_match(pipeline, payload: dict) -> dict:
             "areas": [a.to_dict() for a in r.areas], "pose": pose,
             "fallback_used": bool(r.fallback_used), "n_area_pairs": int(r.n_area_pairs),
             "timings": {**r.timings, "pipeline": seconds}, "cache_hits": dict(r.cache_hits),
-            "settings": dict(r.settings), "versions": _versions(pipeline), "pid": os.getpid()}
+            "settings": dict(r.settings), "versions": _versions(pipeline)}
 
 
 def _run_prepare(pipeline, payload: dict) -> dict:
@@ -86,44 +87,91 @@ def _run_prepare(pipeline, payload: dict) -> dict:
     return {"cache_hits": hits, "seconds": time.perf_counter() - t0}
 
 
-def worker_main(conn, settings: dict, threads: int) -> None:
-    """Entry point of a worker process (``settings``: :class:`service.settings.Settings` as a dict)."""
+def setup_threads(threads: int) -> None:
+    """torch's and OpenCV's threads of this process (before the models are built)."""
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # before torch: see a2pm.cli.main
     import cv2
     cv2.setLogLevel(2)
     cv2.setNumThreads(threads)  # OpenCV's pool too (SIFT, resizes, MAGSAC): workers share the cores
     import torch
     torch.set_num_threads(threads)
+
+
+def open_cache(settings: dict):
+    """The per-image cache of a worker: memory, then Redis (``redis_url`` set), then disk."""
     from a2pm.cache import Cache
+    return Cache(settings["cache_dir"], size_limit=settings["cache_size_bytes"],
+                 redis_url=settings.get("redis_url"), redis_ttl_s=settings.get("redis_ttl_s"),
+                 redis_timeout_s=settings.get("redis_timeout_s"))
+
+
+def build_pipeline(settings: dict, threads: int):
+    """``(pipeline, info)``: one Pipeline on the settings' cache, warmed up (when asked);
+    ``info`` is what the worker reports when ready.  Raises when it cannot serve."""
+    setup_threads(threads)
     from a2pm.errors import A2PMError
     from a2pm.pipeline import Pipeline
 
+    pipeline = Pipeline({"area": settings["area"], "matcher": settings["matcher"],
+                         "size": settings["size"]}, device=settings["device"],
+                        cache=open_cache(settings))
+    warm_s, warm_error = 0.0, None
+    if settings["warmup"]:
+        t0 = time.perf_counter()
+        a, b = warmup_images()
+        matcher = settings["warmup_matcher"] or settings["matcher"]
+        try:
+            pipeline.match(a, b, area=settings["warmup_area"] or settings["area"],
+                           matcher=matcher, size=min(settings["size"], 320))
+        except A2PMError:
+            raise  # a missing model or a bad setting: this worker cannot serve
+        except Exception as exc:  # noqa: BLE001 - the synthetic pair tripped something:
+            # serve anyway (real images may be fine), with the point matcher at least loaded
+            warm_error = f"{type(exc).__name__}: {exc}"
+            pipeline.match(a, b, area="none", matcher=matcher, size=min(settings["size"], 320))
+        warm_s = time.perf_counter() - t0
+    return pipeline, {"pid": os.getpid(), "threads": threads, "warmup_s": warm_s,
+                      "warmup_error": warm_error, "device": str(pipeline.device),
+                      "versions": _versions(pipeline)}
+
+
+#: the cache counters a job reports (their change during the job), for /metrics
+TIER_COUNTERS = ("memory_hits", "redis_hits", "redis_misses", "redis_errors", "disk_hits")
+
+
+def run_job(pipeline, op: str, payload) -> tuple[str, dict]:
+    """One job: ``("ok", result)`` or ``("error", error dict with its status)``; never raises."""
+    from a2pm.errors import A2PMError
+    counters = getattr(pipeline.cache, "counters", dict)
+    before = counters()
     try:
-        cache = Cache(settings["cache_dir"], size_limit=settings["cache_size_bytes"])
-        pipeline = Pipeline({"area": settings["area"], "matcher": settings["matcher"],
-                             "size": settings["size"]}, device=settings["device"], cache=cache)
-        warm_s, warm_error = 0.0, None
-        if settings["warmup"]:
-            t0 = time.perf_counter()
-            a, b = warmup_images()
-            matcher = settings["warmup_matcher"] or settings["matcher"]
-            try:
-                pipeline.match(a, b, area=settings["warmup_area"] or settings["area"],
-                               matcher=matcher, size=min(settings["size"], 320))
-            except A2PMError:
-                raise  # a missing model or a bad setting: this worker cannot serve
-            except Exception as exc:  # noqa: BLE001 - the synthetic pair tripped something:
-                # serve anyway (real images may be fine), with the point matcher at least loaded
-                warm_error = f"{type(exc).__name__}: {exc}"
-                pipeline.match(a, b, area="none", matcher=matcher, size=min(settings["size"], 320))
-            warm_s = time.perf_counter() - t0
+        if op == "match":
+            out = _run_match(pipeline, payload)
+        elif op == "prepare":
+            out = _run_prepare(pipeline, payload)
+        else:
+            return ("error", {"code": "internal_error", "message": f"unknown job {op!r}",
+                              "field": None, "status": 500})
+    except A2PMError as exc:
+        return ("error", {**exc.to_dict(), "status": exc.status})
+    except Exception as exc:  # noqa: BLE001 - a bug must answer 500, not kill the worker
+        return ("error", {"code": "internal_error", "message": f"{type(exc).__name__}: {exc}",
+                          "field": None, "status": 500, "traceback": traceback.format_exc()})
+    after = counters()
+    out["cache_tiers"] = {k: after.get(k, 0) - before.get(k, 0) for k in TIER_COUNTERS}
+    out["pid"] = os.getpid()
+    return ("ok", out)
+
+
+def worker_main(conn, settings: dict, threads: int) -> None:
+    """Entry point of a worker process (``settings``: :class:`service.settings.Settings` as a dict)."""
+    try:
+        pipeline, info = build_pipeline(settings, threads)
     except BaseException as exc:  # noqa: BLE001 - reported to the pool, which gives up on us
         conn.send(("failed", {"message": f"worker start failed: {exc}",
                               "traceback": traceback.format_exc()}))
         return
-    conn.send(("ready", {"pid": os.getpid(), "threads": threads, "warmup_s": warm_s,
-                         "warmup_error": warm_error,
-                         "device": str(pipeline.device), "versions": _versions(pipeline)}))
+    conn.send(("ready", info))
     while True:
         try:
             op, payload = conn.recv()
@@ -132,19 +180,6 @@ def worker_main(conn, settings: dict, threads: int) -> None:
         if op == "stop":
             return
         try:
-            if op == "match":
-                out = ("ok", _run_match(pipeline, payload))
-            elif op == "prepare":
-                out = ("ok", _run_prepare(pipeline, payload))
-            else:
-                out = ("error", {"code": "internal_error", "message": f"unknown job {op!r}",
-                                 "field": None, "status": 500})
-        except A2PMError as exc:
-            out = ("error", {**exc.to_dict(), "status": exc.status})
-        except Exception as exc:  # noqa: BLE001 - a bug must answer 500, not kill the worker
-            out = ("error", {"code": "internal_error", "message": f"{type(exc).__name__}: {exc}",
-                             "field": None, "status": 500, "traceback": traceback.format_exc()})
-        try:
-            conn.send(out)
+            conn.send(run_job(pipeline, op, payload))
         except (BrokenPipeError, OSError):
             return

@@ -54,3 +54,108 @@ def http_fixture(timeout: float = 120):
         with httpx.Client(base_url=server.url, timeout=timeout) as c:
             yield c
     return http
+
+
+# ------------------------------------------------------------------ both engines, Redis
+
+#: the engines a contract test runs against (``server`` fixtures parametrised by these)
+ENGINES = ("embedded", "ray")
+
+
+class RedisServer:
+    """A real ``redis-server`` on a free loopback port (no persistence, bounded memory with
+    the LRU policy docs/deploy.md asks for); ``stop()`` / ``start()`` keep the port."""
+
+    def __init__(self, directory):
+        from service.launch import free_port
+        self.port = free_port()
+        self.url = f"redis://127.0.0.1:{self.port}/0"
+        self.directory = str(directory)
+        self.proc = None
+
+    def start(self) -> "RedisServer":
+        import subprocess
+        import time
+
+        import redis
+        self.proc = subprocess.Popen(
+            ["redis-server", "--port", str(self.port), "--bind", "127.0.0.1", "--save", "",
+             "--appendonly", "no", "--maxmemory", "256mb", "--maxmemory-policy", "allkeys-lru",
+             "--dir", self.directory], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        client = redis.Redis.from_url(self.url, socket_timeout=1)
+        end = time.monotonic() + 20
+        while time.monotonic() < end:
+            try:
+                if client.ping():
+                    return self
+            except redis.RedisError:
+                time.sleep(0.05)
+        raise TimeoutError(f"redis-server did not answer on port {self.port}")
+
+    def stop(self) -> None:
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.terminate()
+            self.proc.wait(10)
+
+    def client(self):
+        import redis
+        return redis.Redis.from_url(self.url, socket_timeout=2)
+
+
+class RayApp:
+    """The a2pm Serve application with these ``A2PM_*`` settings on the test session's Ray
+    cluster (``ray_serve`` fixture), at ``/`` of its HTTP proxy; ``stop()`` deletes it."""
+
+    engine = "ray"
+
+    def __init__(self, url: str, workers: int, env: dict):
+        self.url = url
+        self.settings = {k.removeprefix("A2PM_").lower(): v for k, v in env.items()}
+        self.settings.update(ray_min_replicas=workers, ray_max_replicas=workers)
+
+    def start(self, ready_timeout_s: float = 120.0) -> "RayApp":
+        import time
+
+        from ray import serve
+
+        from service.ray.deployments import APP_NAME, build_app
+        serve.run(build_app(self.settings), name=APP_NAME, route_prefix="/")
+        end = time.monotonic() + ready_timeout_s
+        while time.monotonic() < end:  # the ingress reads the replicas once a second
+            try:
+                if httpx.get(self.url + "/readyz", timeout=5).status_code == 200:
+                    return self
+            except httpx.HTTPError:
+                pass
+            time.sleep(0.2)
+        self.stop()
+        raise TimeoutError(f"the Ray app was not ready within {ready_timeout_s} s")
+
+    def stop(self) -> None:
+        from ray import serve
+
+        from service.ray.deployments import APP_NAME
+        serve.delete(APP_NAME)
+
+
+def start_engine(engine: str, request, tmp_path_factory, workers: int = 1, env: dict | None = None):
+    """A running service on ``engine`` (``url``, ``engine``, ``stop()``): ``a2pm serve`` in a
+    child process, or the Serve application on the session's Ray cluster."""
+    if engine == "ray":
+        root = tmp_path_factory.mktemp("ray-app")
+        return RayApp(request.getfixturevalue("ray_serve"), workers,
+                      {"A2PM_CACHE_DIR": str(root / "cache"), **(env or {})}).start()
+    server = start_server(tmp_path_factory, workers=workers, env=env)
+    server.engine = "embedded"
+    return server
+
+
+def engines_fixture(workers: int = 1, env: dict | None = None, engines=ENGINES):
+    """A module-scoped ``server`` fixture parametrised over the engines (the module's tests
+    run once per engine, one service each)."""
+    @pytest.fixture(scope="module", params=engines)
+    def server(request, tmp_path_factory):
+        s = start_engine(request.param, request, tmp_path_factory, workers, env)
+        yield s
+        s.stop()
+    return server

@@ -1,4 +1,5 @@
-"""Every bad input gets the one error shape, the right status and names its field."""
+"""Every bad input gets the one error shape, the right status and names its field: the
+service's contract, run against both engines (the embedded pool and Ray Serve)."""
 
 from __future__ import annotations
 
@@ -9,18 +10,13 @@ import httpx
 import numpy as np
 import pytest
 
-from service_helpers import CHEAP, png, start_server
+from service_helpers import CHEAP, engines_fixture, png
 
 KEY = "s3cret"
 
-
-@pytest.fixture(scope="module")
-def server(tmp_path_factory):
-    s = start_server(tmp_path_factory, workers=1, env={
-        **CHEAP, "A2PM_API_KEY": KEY, "A2PM_MAX_BODY_BYTES": str(2 * 2 ** 20),
-        "A2PM_MAX_PIXELS": str(1_000_000)})
-    yield s
-    s.stop()
+server = engines_fixture(workers=1, env={
+    **CHEAP, "A2PM_API_KEY": KEY, "A2PM_MAX_BODY_BYTES": str(2 * 2 ** 20),
+    "A2PM_MAX_PIXELS": str(1_000_000)})
 
 
 @pytest.fixture(scope="module")
@@ -184,13 +180,15 @@ def test_unknown_route_has_the_error_shape(http):
     assert error_of(http.get("/v2/nothing"), 404)["code"] == "not_found"
 
 
-def test_info_and_metrics(http):
+def test_info_and_metrics(http, server):
     info = http.get("/v1/info").json()
+    assert info["engine"] == server.engine
     assert "sift" in info["matchers"] and info["area_methods"] == ["dmesa", "mesa", "none"]
     assert info["limits"]["max_pixels"] == 1_000_000 and info["auth"] is True
     assert all(w["pid"] for w in info["workers"])
     text = http.get("/metrics").text
     for name in ("a2pm_requests_total", "a2pm_request_seconds_bucket", "a2pm_stage_seconds_bucket",
-                 "a2pm_queue_depth", "a2pm_cache_hit_ratio", "a2pm_workers_ready"):
+                 "a2pm_queue_depth", "a2pm_cache_hit_ratio", "a2pm_workers_ready",
+                 f'a2pm_engine_info{{engine="{server.engine}"}} 1.0'):
         assert name in text
     assert 'route="/v1/match",status="422"' in text

@@ -1,4 +1,5 @@
-"""The worker pool under load: parallel requests, a killed worker, deadlines, draining."""
+"""The engines under load: parallel requests, 503 when full, deadlines (both engines); a killed
+worker and draining (the embedded pool; a Ray replica killed: test_shared.py)."""
 
 from __future__ import annotations
 
@@ -13,16 +14,16 @@ import cv2
 import httpx
 import pytest
 
-from service_helpers import CHEAP, png, start_server, texture
+from service_helpers import CHEAP, engines_fixture, png, texture
 
 SLOW = json.dumps({"size": 960, "max_keypoints": 8000})  # sift at 960 px: a few tenths of a second
 
+server = engines_fixture(workers=2, env={**CHEAP, "A2PM_QUEUE_SIZE": "2"})
 
-@pytest.fixture(scope="module")
-def server(tmp_path_factory):
-    s = start_server(tmp_path_factory, workers=2, env={**CHEAP, "A2PM_QUEUE_SIZE": "2"})
-    yield s
-    s.stop()
+
+def pool_only(server):
+    if server.engine != "embedded":
+        pytest.skip("the embedded pool's own processes (Ray's replica kill: test_shared.py)")
 
 
 @pytest.fixture(scope="module")
@@ -72,6 +73,7 @@ def test_deadline_is_504(server, big_files):
 
 
 def test_killed_worker_fails_only_its_request_and_is_replaced(server, files, big_files):
+    pool_only(server)
     # wait until the worker that ran the abandoned (504) job is free again
     end = time.monotonic() + 60
     while any(w["busy"] for w in workers(server)) and time.monotonic() < end:
@@ -113,6 +115,7 @@ def test_killed_worker_fails_only_its_request_and_is_replaced(server, files, big
 
 
 def test_shutdown_drains_in_flight_requests(server, big_files):
+    pool_only(server)
     results = {}
 
     def slow():
