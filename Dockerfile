@@ -1,4 +1,6 @@
 # a2pm service image: installs exactly as README.md does, then runs `a2pm serve`.
+# The same image is every node of a Ray cluster (Ray 2.61.0 is in requirements.lock): KubeRay
+# runs `ray start` in it (deploy/rayservice.yaml), `serve run deploy/serve.yaml` deploys on it.
 #   CPU (default):  docker build -t a2pm . && docker run -p 8000:8000 a2pm
 #   CUDA base:      docker build --build-arg BASE=nvidia/cuda:12.8.1-cudnn-runtime-ubuntu22.04 -t a2pm:cuda .
 #                   docker run --gpus all -p 8000:8000 a2pm:cuda   (workers use the GPU: A2PM_DEVICE=auto)
@@ -6,7 +8,8 @@
 ARG BASE=python:3.11-slim
 FROM ${BASE}
 
-ENV DEBIAN_FRONTEND=noninteractive PYTHONUNBUFFERED=1 A2PM_CACHE_DIR=/cache
+ENV DEBIAN_FRONTEND=noninteractive PYTHONUNBUFFERED=1 A2PM_CACHE_DIR=/cache \
+    PATH=/app/.venv/bin:$PATH
 # a CUDA base has no Python 3.11: take it from the distribution (python:3.11-slim has it already)
 RUN if ! command -v python3.11 >/dev/null; then \
         apt-get update && apt-get install -y --no-install-recommends python3.11 python3.11-venv \
@@ -22,8 +25,10 @@ COPY a2pm a2pm
 COPY service service
 COPY clients clients
 RUN PYTHON=python3.11 bash scripts/install.sh
+COPY deploy deploy
 
 VOLUME /cache
+# 8000: the API (embedded or Serve's proxy); Ray nodes also use 6379 (GCS), 8265 (dashboard)
 EXPOSE 8000
 HEALTHCHECK --interval=30s --timeout=5s --start-period=120s \
     CMD .venv/bin/python -c "import urllib.request as u; u.urlopen('http://127.0.0.1:8000/readyz', timeout=4)"
