@@ -69,3 +69,18 @@ def test_uploaded_images_are_shared_and_checked(redis_server):
     other = np.zeros((4, 4), np.uint8)  # a blob under an id it does not have: never answered
     redis_server.client().set("a2pm:image:" + "0" * 64, encode_value(other))
     assert two.get("0" * 64) is None and not redis_server.client().exists("a2pm:image:" + "0" * 64)
+
+
+def test_a_redis_that_does_not_answer_costs_one_timeout(caches):
+    """A listener that accepts and never answers (a hung Redis): bounded by the timeout."""
+    import socket
+    with socket.socket() as mute:
+        mute.bind(("127.0.0.1", 0))
+        mute.listen(8)
+        c = caches("mute", url=f"redis://127.0.0.1:{mute.getsockname()[1]}/0",
+                   redis_timeout_s=0.3)
+        t0 = time.monotonic()
+        for i in range(3):  # the first waits its timeout, the others skip Redis at once
+            assert c.get_or_compute(f"k-mute-{i}", lambda: i) == (i, False)
+        assert time.monotonic() - t0 < 1.5
+        assert c.counters()["redis_errors"] == 1
