@@ -11,6 +11,13 @@ With ``area="mesa"`` the area matchers are also timed alone, MESA against DMESA
 on the same pairs and graphs in the same run (paper: MESA 4.7x slower; target
 <= 3x), and MESA once more without ABN pruning, to count the similarity
 evaluations that pruning saves.
+
+With ``cold=True`` every pair is also timed never seen (``cold_seconds_per_pair``): the
+cache is emptied before each call, so both segmentations, both descriptor maps and the
+sparse matchers' features are computed, as for a localization query; the models stay
+loaded (a running service).  Plain matching is timed the same way
+(``cold_plain_seconds_per_pair``, the sparse matchers' features computed), and
+``cold_stages`` splits the A2PM call.  The warm keys are unchanged.
 """
 
 from __future__ import annotations
@@ -32,7 +39,8 @@ __all__ = ["register", "bench_match"]
 
 def bench_match(data: str, matcher: str = "xfeat_star", area: str = "dmesa", size: int = 640,
                 limit: int | None = None, device="auto", repeats: int = 1,
-                max_areas: int | None = None, mesa_similarity: str | None = None) -> dict:
+                max_areas: int | None = None, mesa_similarity: str | None = None,
+                cold: bool = False) -> dict:
     from ..fusion import default_conf as fusion_defaults
     from ..pipeline import Pipeline, match_whole
 
@@ -73,6 +81,8 @@ def bench_match(data: str, matcher: str = "xfeat_star", area: str = "dmesa", siz
     p, f = float(np.mean(plain)), float(np.mean(full))
     extra = _mesa_against_dmesa(pipeline, images, repeats, mesa_conf) if area == "mesa" else {}
     stats = pipeline.cache.stats()
+    if cold:
+        extra.update(_cold(pipeline, images, repeats, matcher, size, a2pm))
     pipeline.cache.close()
     scratch.cleanup()
     return {"plain_seconds_per_pair": p, "a2pm_seconds_per_pair": f, "ratio": f / p,
@@ -84,6 +94,27 @@ def bench_match(data: str, matcher: str = "xfeat_star", area: str = "dmesa", siz
             "area_pairs_matched_per_pair": float(np.mean([k for _, k in n_areas])),
             "max_areas": fusion_conf.get("max_areas", fusion_defaults["max_areas"]),
             "cache": stats, **extra}
+
+
+def _cold(pipeline, images, repeats: int, matcher: str, size: int, a2pm) -> dict:
+    """Each pair as never seen: the cache emptied before each timed call (models loaded)."""
+    plain, full = [], []
+    stages: dict[str, list[float]] = defaultdict(list)
+    for _ in range(repeats):
+        for a, b in images:
+            pipeline.cache.clear()
+            t0 = time.perf_counter()
+            pipeline.match(a, b, area="none", matcher=matcher, size=size)
+            plain.append(time.perf_counter() - t0)
+            pipeline.cache.clear()
+            t0 = time.perf_counter()
+            r = a2pm(a, b)
+            full.append(time.perf_counter() - t0)
+            for k, v in r.timings.items():
+                stages[k].append(v)
+    p, f = float(np.mean(plain)), float(np.mean(full))
+    return {"cold_seconds_per_pair": f, "cold_plain_seconds_per_pair": p, "cold_ratio": f / p,
+            "cold_stages": {k: float(np.sum(v) / len(full)) for k, v in stages.items()}}
 
 
 def _mesa_against_dmesa(pipeline, images, repeats: int, mesa_conf: dict) -> dict:
@@ -122,7 +153,8 @@ def _mesa_against_dmesa(pipeline, images, repeats: int, mesa_conf: dict) -> dict
 def cmd_bench_match(args) -> int:
     from .cli import write_json_atomic
     out = bench_match(args.data, args.matcher, args.area, args.size, args.limit, args.device,
-                      max_areas=args.max_areas, mesa_similarity=args.mesa_similarity)
+                      max_areas=args.max_areas, mesa_similarity=args.mesa_similarity,
+                      cold=args.cold)
     rows = [["matcher call " + out["matcher"], 1000 * out["matcher_seconds_per_pair"],
              out["matcher_seconds_per_pair"] / out["plain_seconds_per_pair"]],
             ["plain " + out["matcher"] + " (pipeline, area none)", 1000 * out["plain_seconds_per_pair"], 1.0],
@@ -147,6 +179,11 @@ def cmd_bench_match(args) -> int:
               f"{out['similarity_evaluations_unpruned']:.0f} without "
               f"({out['similarity_pruned']:.0f} answered by pruning); "
               f"MESA areas per pair {out['mesa_areas_per_pair']:.1f}")
+    if "cold_seconds_per_pair" in out:
+        print(f"\ncold (never-seen pair, empty cache): A2PM {out['cold_seconds_per_pair']:.2f} s, "
+              f"plain {out['cold_plain_seconds_per_pair']:.2f} s per pair, ratio "
+              f"{out['cold_ratio']:.2f}; stages (ms) " + ", ".join(
+                  f"{k} {1000 * v:.0f}" for k, v in out["cold_stages"].items()))
     if args.json:
         write_json_atomic(args.json, out)
     return 0
@@ -167,5 +204,7 @@ def register(commands, bench) -> None:
                    help="area pairs point-matched per image pair (default: the fusion's, 2)")
     p.add_argument("--mesa-similarity", choices=SIMILARITIES, default=None,
                    help="with --area mesa: MESA's area similarity (default: image)")
+    p.add_argument("--cold", action="store_true",
+                   help="also time each pair never seen (cache emptied first): cold_seconds_per_pair")
     p.add_argument("--json", metavar="OUT")
     p.set_defaults(func=cmd_bench_match)

@@ -184,10 +184,16 @@ def test_results_page_with_saved_runs_and_the_comparison(data_dir, tmp_path):
     assert bad.returncode == 2 and "--saved-only needs --runs-dir" in bad.stderr
 
 
-def test_bench_match_mesa_reports_mesa_against_dmesa_and_the_pruning(data_dir, tmp_path):
+def test_bench_match_mesa_reports_mesa_against_dmesa_the_pruning_and_the_cold_pair(data_dir,
+                                                                                 tmp_path):
     from a2pm.eval.bench_match import bench_match
     sub = subset(data_dir, "rgbd", ["rgbd_4_5"], tmp_path / "rgbd")
-    out = bench_match(str(sub), matcher="xfeat", area="mesa", size=320)
+    out = bench_match(str(sub), matcher="xfeat", area="mesa", size=320, cold=True)
+    # a never-seen pair pays both segmentations (cached in the warm runs)
+    assert out["cold_seconds_per_pair"] > out["a2pm_seconds_per_pair"]
+    assert out["cold_stages"]["segmentation"] > 10 * out["stages"]["segmentation"]
+    assert out["cold_ratio"] == pytest.approx(out["cold_seconds_per_pair"]
+                                              / out["cold_plain_seconds_per_pair"])
     for key in ("mesa_area_seconds_per_pair", "dmesa_area_seconds_per_pair", "mesa_over_dmesa",
                 "similarity_evaluations", "similarity_evaluations_unpruned", "ratio"):
         assert out[key] > 0, key
