@@ -1,4 +1,4 @@
-"""Per-image features of the sparse matchers, cached by content: the same matches as
+"""Per-image features of the sparse matchers and XFeat*, cached by content: the same matches as
 without the cache, and N pairs over M images cost M extractions."""
 
 from __future__ import annotations
@@ -20,7 +20,8 @@ def images(data_dir):
     return [resize_longer(read_image(root / f"000{i}.jpg"), 320)[0] for i in range(3)]
 
 
-@pytest.mark.parametrize("name", ["sift", "xfeat", "xfeat_lighterglue", "aliked_lightglue"])
+@pytest.mark.parametrize("name", ["sift", "xfeat", "xfeat_star", "xfeat_lighterglue",
+                                  "aliked_lightglue"])
 def test_cached_features_give_the_same_matches(name, images, tmp_path):
     conf = {"max_keypoints": 512}
     plain = get_matcher(name, conf, device="cpu")
@@ -53,6 +54,18 @@ def test_prepare_puts_the_default_matchers_features_in_the_cache(images, tmp_pat
     assert len(r.matches) > 20
     assert pm.feature_stats["extractions"] == before["extractions"]  # both from the cache
     assert pm.feature_stats["hits"] == before["hits"] + 2
-    # a semi-dense matcher has no per-image features: nothing to prepare
+    # XFeat*'s per-image features too (the default matcher's whole-image match of a warm pair)
     star = Pipeline({"matcher": "xfeat_star", "size": 320}, device="cpu", cache=Cache(tmp_path))
-    assert star.prepare(images[0], "none") == {}
+    assert star.prepare(images[0], "none") == {"features": False}
+    assert star.prepare(images[0], "none") == {"features": True}
+
+
+def test_xfeat_star_batched_crops_match_the_per_image_path(images):
+    """Without a cache XFeat* runs same-shape pairs as one network batch; the matches are
+    those of the per-image path within float rounding."""
+    star = get_matcher("xfeat_star", {"max_keypoints": 1024}, device="cpu")
+    pairs = [(images[0], images[1]), (images[1], images[2])]
+    for one, batched in zip([star.match(a, b) for a, b in pairs], star.match_batch(pairs)):
+        assert len(one) > 20 and len(one) == len(batched)
+        assert np.abs(one.points0 - batched.points0).max() < 1e-3
+        assert np.abs(one.points1 - batched.points1).max() < 1e-3

@@ -230,7 +230,8 @@ def test_mesa_end_to_end_pose_against_ground_truth(pipeline, data_dir):
     assert result.settings["area"] == "mesa" and len(result.matches) > 200
     err_R, err_t = pose_error_deg(result.pose, np.array(row["T_0to1"]))
     assert max(err_R, err_t) < 15.0
-    assert pipeline.prepare(a, "mesa") == {"segmentation": True}
+    hits = pipeline.prepare(a, "mesa")  # and the default matcher XFeat*'s features at 640
+    assert set(hits) == {"features", "segmentation"} and hits["segmentation"] is True
 
 
 @pytest.mark.parametrize("area_conf", [
