@@ -67,14 +67,16 @@ def _versus_plain_table(results: list[dict]) -> str:
             verdict = "same"
         else:
             verdict = "better" if (delta > 0 if higher else delta < 0) else "worse"
+        relative = None if delta is None or not a else 100.0 * delta / abs(a)
         rows.append([Path(r["data"]).name, r["matcher"], r["size"],
                      r["area"] + ("" if run_key(r)[3] == "opencv" else f" ({run_key(r)[3]})"), label, a, b, delta,
-                     verdict,
-                     r["seconds_per_pair"] / base["seconds_per_pair"]])
+                     verdict, relative,
+                     r["seconds_per_pair"] / base["seconds_per_pair"],
+                     "screened" if "raw_precision" in r["summary"] else "before screen"])
     if not rows:
         return ""
     headers = ["set", "matcher", "size", "area", "figure", "plain", "A2PM", "change", "",
-               "time x plain"]
+               "change %", "time x plain", "fusion"]
     tally = []
     for area in dict.fromkeys(row[3] for row in rows):
         verdicts = [row[8] for row in rows if row[3] == area]
@@ -131,7 +133,13 @@ def render_results_page(results: list[dict], command: str, not_run: list[str] = 
         lines += ["## Area-to-point matching against plain matching", "",
                   "The same matcher at the same size, alone (`none`) and inside matched areas; "
                   "pose sets by AUC@10 (higher is better), homography and fundamental sets by "
-                  "their median pixel error (lower is better).", "", versus, ""]
+                  "their median pixel error (lower is better); `change %` relative to plain; "
+                  "`fusion`: `screened` for runs with the fusion's support screen and the weak-F "
+                  "rule (issue 11), `before screen` for older runs of the fusion without them "
+                  "(their matches may differ where a denied proposal or a weak whole-image F "
+                  "was involved).  `time x plain` compares runs that may have been timed under "
+                  "different loads; `a2pm bench match` times both in one process.", "",
+                  versus, ""]
     diagnostics = _diagnostics_table(results)
     if diagnostics:
         lines += ["## What each stage did", "",
