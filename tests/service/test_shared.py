@@ -25,7 +25,9 @@ SLOW = json.dumps({"size": 960})
 @pytest.fixture(scope="module", params=["embedded", "ray"])
 def server(request, tmp_path_factory, redis_server):
     s = start_engine(request.param, request, tmp_path_factory, workers=2,
-                     env={**CHEAP, "A2PM_REDIS_URL": redis_server.url, "A2PM_QUEUE_SIZE": "4"})
+                     env={**CHEAP, "A2PM_REDIS_URL": redis_server.url, "A2PM_QUEUE_SIZE": "4",
+                          # a slow match on a shared 2-core machine, beside a replica starting
+                          "A2PM_DEADLINE_S": "400"})
     yield s
     s.stop()
 
@@ -98,17 +100,17 @@ def test_replica_killed_mid_request_fails_only_it(server, http):
 
     def slow(name):
         results[name] = httpx.post(server.url + "/v1/match", files=files, data={"options": SLOW},
-                                   timeout=120)
+                                   timeout=450)
     threads = [threading.Thread(target=slow, args=(n,)) for n in ("one", "two")]
     for t in threads:
         t.start()
     end = time.monotonic() + 30
     while metric(http, "a2pm_inflight") < 2 and time.monotonic() < end:
         time.sleep(0.05)
-    time.sleep(0.5)  # decoded and sent: one on each replica (max_ongoing_requests 1)
+    time.sleep(0.3)  # decoded and sent: one on each replica (max_ongoing_requests 1)
     os.kill(pids[0], signal.SIGKILL)
     for t in threads:
-        t.join(120)
+        t.join(450)
     codes = sorted(r.status_code for r in results.values())
     assert codes[0] == 200 and codes[1] in (502, 503), [r.text[:200] for r in results.values()]
     failed = next(r for r in results.values() if r.status_code != 200)
