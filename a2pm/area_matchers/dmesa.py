@@ -156,12 +156,14 @@ class DMESA(AreaMatcher):
         out = [AreaMatch(bs, bt, score, "0to1") for bs, bt, score in
                self._direction(image0, gray0, feats0, feats1, sources0, matches, 0, timings)]
         if self.conf["both_directions"] and len(sources1):
+            keep = np.ones(len(sources1), dtype=bool)
             if out:
                 iou = box_iou(sources1, np.array([m.box1 for m in out]))
-                sources1 = sources1[iou.max(axis=1) < self.conf["iou_skip"]]
+                keep = iou.max(axis=1) < self.conf["iou_skip"]
             reverse = Matches(matches.points1, matches.points0, matches.confidence)
             out += [AreaMatch(bt, bs, score, "1to0") for bs, bt, score in
-                    self._direction(image1, gray1, feats1, feats0, sources1, reverse, 1, timings)]
+                    self._direction(image1, gray1, feats1, feats0, sources1, reverse, 1, timings,
+                                    keep)]
         return [self._grown(m, image0.shape, image1.shape) for m in out]
 
     def _grown(self, m: AreaMatch, shape0, shape1) -> AreaMatch:
@@ -190,14 +192,19 @@ class DMESA(AreaMatcher):
 
     def _direction(self, image: np.ndarray, gray: np.ndarray, fs: DenseFeatures,
                    ft: DenseFeatures, boxes: np.ndarray, matches: Matches, direction: int,
-                   timings: dict[str, float]) -> list[tuple[tuple, tuple, float]]:
-        """Match each source box of ``image`` into the target; ``matches``: image-level
-        patch matches, ``points0`` in the source image, ``points1`` in the target."""
-        if len(boxes) == 0:
+                   timings: dict[str, float], keep: np.ndarray | None = None
+                   ) -> list[tuple[tuple, tuple, float]]:
+        """Match each source box of ``image`` (those ``keep`` marks, default all) into the
+        target; ``matches``: image-level patch matches, ``points0`` in the source image,
+        ``points1`` in the target.  The crops of all of ``boxes``, the image's source-level
+        areas, are a per-image product (cached)."""
+        if len(boxes) == 0 or (keep is not None and not keep.any()):
             return []
         c = self.conf
         t = time.perf_counter()
-        crops = self.coarse.crop_features(image, boxes, gray)
+        crops = self.coarse.area_crop_features(image, boxes, gray)
+        if keep is not None and not keep.all():
+            boxes, crops = boxes[keep], crops.subset(keep)
         timings["crops"] += time.perf_counter() - t
         t = time.perf_counter()
         forward = self.coarse.match_areas_to_image(image, boxes, ft, crops)

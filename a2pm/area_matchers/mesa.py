@@ -221,8 +221,8 @@ class MESA(AreaMatcher):
         c = self.conf
         t = time.perf_counter()
         if c["similarity"] == "crops":
-            crops0 = self.coarse.crop_features(image0, graph0.boxes(), gray_float(image0))
-            crops1 = self.coarse.crop_features(image1, graph1.boxes(), gray_float(image1))
+            crops0 = self.coarse.area_crop_features(image0, graph0.boxes(), gray_float(image0))
+            crops1 = self.coarse.area_crop_features(image1, graph1.boxes(), gray_float(image1))
             timings["features"] += time.perf_counter() - t
             return lambda pairs: crop_similarities(
                 crops0, crops1, pairs, c["temperature"], c["crop_min_confidence"],

@@ -198,6 +198,24 @@ def test_dmesa_areas_contain_the_ground_truth_reprojection(dmesa, rgbd):
     assert contained / checked >= 0.85
 
 
+def test_cached_area_crops_give_the_same_areas(dmesa, rgbd, tmp_path):
+    """An image's area crops are a per-image product: with a cache, the second pair the
+    image is in takes them from it, and the areas are those computed without a cache."""
+    from a2pm.cache import Cache
+    im0, im1, *_ = rgbd
+    graph = grid_graph()
+    cached = DMESA(device="cpu", cache=Cache(tmp_path))
+    calls = []
+    compute = cached.coarse.crop_features
+    cached.coarse.crop_features = lambda *a, **k: calls.append(len(a[1])) or compute(*a, **k)
+    for a, b in ((im0, im1), (im0, im1[::-1, ::-1].copy())):
+        want = [(m.box0, m.box1, m.score) for m in dmesa.match_areas(a, b, graph, graph)]
+        got = [(m.box0, m.box1, m.score) for m in cached.match_areas(a, b, graph, graph)]
+        assert got == want and want
+    # image 0's 15 crops once, then each image 1's (all of its areas, a subset used)
+    assert calls == [15, 15, 15]
+
+
 def test_identical_images_match_each_area_to_itself(dmesa, rgbd):
     im0 = rgbd[0]
     graph = grid_graph(step=(220, 280))
