@@ -129,7 +129,8 @@ class SharedImageStore(ImageStore):
 
     def put(self, image: np.ndarray) -> str:
         key = super().put(image)
-        self.redis.set(key, encode_value(image))
+        if image.nbytes <= self.max_bytes:  # the local bound holds for Redis too
+            self.redis.set(key, encode_value(image))
         return key
 
     def get(self, key: str) -> np.ndarray | None:
