@@ -196,12 +196,15 @@ class DMESA(AreaMatcher):
                    ) -> list[tuple[tuple, tuple, float]]:
         """Match each source box of ``image`` (those ``keep`` marks, default all) into the
         target; ``matches``: image-level patch matches, ``points0`` in the source image,
-        ``points1`` in the target.  The crops of all of ``boxes``, the image's source-level
-        areas, are a per-image product (cached)."""
+        ``points1`` in the target.  With a cache, the crops of all of ``boxes`` (the image's
+        source-level areas, a per-image product) come from it; without, only the kept ones
+        are computed."""
         if len(boxes) == 0 or (keep is not None and not keep.any()):
             return []
         c = self.conf
         t = time.perf_counter()
+        if keep is not None and not keep.all() and not self.coarse.cache.enabled:
+            boxes, keep = boxes[keep], None
         crops = self.coarse.area_crop_features(image, boxes, gray)
         if keep is not None and not keep.all():
             boxes, crops = boxes[keep], crops.subset(keep)
