@@ -100,9 +100,10 @@ def test_prepare_fills_the_per_image_caches(tmp_path, rgbd_pair):
     assert result.cache_hits == {"segmentation0": True, "segmentation1": True}
     after = pipeline.cache.stats()
     # descriptor maps were cached too: what was computed is XFeat's point features (the
-    # whole images' and the crops', stored by content as the sparse matchers' products)
+    # whole images' and the crops', stored by content as the sparse matchers' products) and
+    # DMESA's area crops of each image (they need the graph, which prepare does not build)
     extracted = pipeline._part("matcher", "xfeat", None).feature_stats["extractions"]
-    assert after["computes"] == before["computes"] + extracted
+    assert after["computes"] == before["computes"] + extracted + 2
 
 
 def test_areas_of_unrelated_images_give_a_well_formed_result(pipeline, rgbd_pair, data_dir):
