@@ -20,10 +20,7 @@ applications:
         OMP_WAIT_POLICY: PASSIVE
         # A2PM_REDIS_URL: redis://redis:6379/0   # shared images and per-image products
         # A2PM_API_KEY: ...                        # or a secret (KubeRay: env from a Secret)
-    args:
-      area: dmesa
-      matcher: xfeat_star
-      size: 640
+    args:                     # area / matcher / size: the service's defaults unless set here
       queue_size: 16
       ray_replica_cpus: 2
       ray_min_replicas: 1
