@@ -106,6 +106,32 @@ def _diagnostics_table(results: list[dict]) -> str:
     return format_table(headers, rows, True)
 
 
+def _combinations_table(results: list[dict]) -> str:
+    """AUC@10 of each (area, matcher, size, estimator) on every pose set, and the mean over
+    the pose sets that every well-covered combination (run on all but at most two of the
+    sets) was run on: the fair comparison; a combination missing one of those gets none."""
+    pose = [r for r in results if r["kind"] in ("pose", "rectified")]
+    combos: dict[tuple, dict[str, float]] = defaultdict(dict)
+    for r in pose:
+        combos[(r["area"], r["matcher"], r["size"], r.get("estimator", "opencv"))][
+            Path(r["data"]).name] = r["summary"].get("auc10")
+    if len(combos) < 2:
+        return ""
+    sets = sorted({s for c in combos.values() for s in c})
+    covered = [c for c in combos.values() if len(c) >= len(sets) - 2]
+    common = [s for s in sets if all(s in c for c in covered)]
+    rows = []
+    for (area, matcher, size, est), by_set in combos.items():
+        have = common and all(s in by_set and by_set[s] is not None for s in common)
+        mean = sum(by_set[s] for s in common) / len(common) if have else None
+        rows.append([area, matcher, size, est, *(by_set.get(s) for s in sets), mean,
+                     len(by_set)])
+    rows.sort(key=lambda row: float("inf") if row[-2] is None else -row[-2])
+    headers = ["area", "matcher", "size", "estimator", *sets,
+               f"mean ({', '.join(common) or 'no set in common'})", "sets run"]
+    return format_table(headers, rows, True)
+
+
 def render_results_page(results: list[dict], command: str, not_run: list[str] = ()) -> str:
     by_set: dict[str, list[dict]] = defaultdict(list)
     for r in results:
@@ -140,6 +166,17 @@ def render_results_page(results: list[dict], command: str, not_run: list[str] = 
                   "was involved).  `time x plain` compares runs that may have been timed under "
                   "different loads; `a2pm bench match` times both in one process.", "",
                   versus, ""]
+    combinations = _combinations_table(results)
+    if combinations:
+        from ..pipeline import Pipeline
+        d = Pipeline.default_conf
+        lines += ["## Which combination is best", "",
+                  "AUC@10 of every area method + matcher on every pose set (`-`: not run), "
+                  "best first by the mean over the sets every combination was run on. "
+                  f"The pipeline's and the service's default is area `{d['area']}`, matcher "
+                  f"`{d['matcher']}`, size {d['size']}, estimator `{d['estimator']}` "
+                  "(`a2pm.pipeline.Pipeline.default_conf`; the README says why).", "",
+                  combinations, ""]
     diagnostics = _diagnostics_table(results)
     if diagnostics:
         lines += ["## What each stage did", "",

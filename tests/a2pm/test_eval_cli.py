@@ -176,6 +176,7 @@ def test_results_page_with_saved_runs_and_the_comparison(data_dir, tmp_path):
     assert "| kitti00 | sift | 320 | mesa | AUC@10 |" in text and "`mesa`: " in text
     assert "change % | time x plain | fusion |" in text and "| screened |" in text
     assert "| raw precision | area precision |" in text      # before and after the support screen
+    assert "## Which combination is best" in text and "| mean (kitti00) | sets run |" in text
     doc = json.loads((runs / "kitti00__sift__dmesa__320.json").read_text())
     assert 0 <= doc["summary"]["raw_precision"] <= 1 and all(
         len(p["raw_right"]) >= len(p["right"]) for p in doc["pairs"])
