@@ -84,8 +84,13 @@ class Pipeline:
     """Area-to-point matching with models and caches reused across calls."""
 
     default_conf = {
-        "area": "dmesa",          # SPEC 5: DMESA, the training-free dense area matcher
-        "matcher": "xfeat_star",  # choice: the best plain matcher of docs/results.md on CPU
+        # choice (issue 11): the best measured combination over the dev pose sets at <= 3 s a
+        # warm 640x480 pair on 2 CPU cores (docs/results.md, "Which combination is best"):
+        # ALIKED+LightGlue alone, AUC@10 mean 76.9 over indoor / kitti00 / rgbd against 73.7
+        # for DMESA + XFeat+LighterGlue; DMESA + ALIKED+LightGlue (+6 on temple) costs about
+        # 3x plain ALIKED's 1.7 s.  area="dmesa" / "mesa" on request.
+        "area": "none",
+        "matcher": "aliked_lightglue",
         "segmenter": "mobilesam",  # SPEC 8: the only segmenter whose weights a package ships
         "size": 640,              # paper: 480 ("small") or 640 ("large"); choice: 640, the eval default
         "estimator": "opencv",    # SPEC 7: MAGSAC++; "poselib" (LO-RANSAC) on request

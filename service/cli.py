@@ -194,7 +194,7 @@ def register(commands, bench) -> None:
     b.add_argument("--workers", type=positive_int, default=None,
                    help="workers of the served app (default: the number of cores)")
     b.add_argument("--area", default=None, help="default: the service's default (dmesa)")
-    b.add_argument("--matcher", default=None, help="default: the service's default (xfeat_star)")
+    b.add_argument("--matcher", default=None, help="default: the service's default (aliked_lightglue)")
     b.add_argument("--size", type=positive_int, default=None, help="default: the service's (640)")
     b.add_argument("--engine", choices=("embedded", "ray"), default="embedded",
                    help="ray: Ray Serve at each --replicas against the embedded pool (1 worker)")

@@ -74,8 +74,11 @@ class Settings(BaseSettings):
                                    description="choice: decoded uploaded images kept in memory "
                                                "(LRU by bytes; 1 GiB ~ 1000 VGA RGB images)")
     device: str = Field("auto", description="torch device of the workers: auto, cpu, cuda[:N]")
-    area: Literal["dmesa", "mesa", "none"] = Field("dmesa", description="default area method (SPEC 5)")
-    matcher: str = Field("xfeat_star", description="default point matcher (Pipeline.default_conf)")
+    area: Literal["dmesa", "mesa", "none"] = Field(
+        "none", description="default area method (Pipeline.default_conf: the best measured at "
+                            "<= 3 s a pair, docs/results.md)")
+    matcher: str = Field("aliked_lightglue",
+                         description="default point matcher (Pipeline.default_conf)")
     size: int = Field(640, ge=32, le=4096, description="default matcher input size (longer side, px)")
     estimator: Literal["opencv", "poselib"] = Field(
         "opencv", description="default robust estimator of the pose / F (Pipeline.default_conf)")

@@ -88,7 +88,7 @@ def test_bad_settings_are_clear_errors(pipeline, rgbd_pair, kwargs, field):
 def test_prepare_fills_the_per_image_caches(tmp_path, rgbd_pair):
     a, b, _ = rgbd_pair
     pipeline = Pipeline(cache=Cache(tmp_path / "cache"))
-    # the default matcher XFeat*'s features at the default size, then the segmentation
+    # the default matcher's features at the default size, then the segmentation
     assert pipeline.prepare(a, "dmesa") == {"features": False, "segmentation": False}
     assert pipeline.prepare(a, "dmesa") == {"features": True, "segmentation": True}
     assert pipeline.prepare(a, "none") == {"features": True}
