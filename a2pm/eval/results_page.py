@@ -172,7 +172,8 @@ def render_results_page(results: list[dict], command: str, not_run: list[str] = 
         d = Pipeline.default_conf
         lines += ["## Which combination is best", "",
                   "AUC@10 of every area method + matcher on every pose set (`-`: not run), "
-                  "best first by the mean over the sets every combination was run on. "
+                  "best first by the mean over the sets that every combination run on all but at "
+                  "most two of them shares (a combination missing one of those gets no mean). "
                   f"The pipeline's and the service's default is area `{d['area']}`, matcher "
                   f"`{d['matcher']}`, size {d['size']}, estimator `{d['estimator']}` "
                   "(`a2pm.pipeline.Pipeline.default_conf`; the README says why).", "",
