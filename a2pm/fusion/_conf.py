@@ -39,8 +39,8 @@ default_conf: Mapping[str, Any] = {
     "min_support": 0.5,     # choice (issue 11): a proposal is dropped before selection when its
                             # support is below this or fewer than `min_joining` whole-image matches
                             # join its boxes (select.support_screen; None: no screen).  Indoor,
-                            # DMESA + xfeat_lighterglue@640: raw proposals 0.62 right; passing
-                            # 0.9 right, 98 % of the right ones passing (issue 11's note)
+                            # DMESA + xfeat_lighterglue@640: raw proposals 0.54 right, passing
+                            # 0.88, the same AUC (issue 11's note)
     "min_joining": 3,       # choice: see min_support
     "select_overlap": 0.5,  # choice: skip a pair whose box overlaps a better pair's box more (the
                             # intersection over the smaller box: nested areas crowd one spot)

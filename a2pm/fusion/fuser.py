@@ -13,7 +13,7 @@ from ..image_io import check_image
 from ._conf import default_conf, make_conf
 from .gam import FusionResult, GlobalMatches, call_once, resolve_global, geometric_area_matching
 from .matching import match_area_pairs_detailed, match_global
-from .select import match_support, select_area_pairs, support_counts, support_screen
+from .select import select_area_pairs, support_counts, support_from_counts, support_screen
 
 log = logging.getLogger(__name__)
 
@@ -75,7 +75,7 @@ class AreaFusion:
             passed = [int(i) for i in np.flatnonzero(support_screen(
                 counts, self.conf["min_support"], self.conf["min_joining"]))]
             if self.conf["select_by"] == "support":
-                support = match_support(None, None, counts=counts)[passed]
+                support = support_from_counts(counts)[passed]
         proposals = area_pairs
         area_pairs = [proposals[i] for i in passed]
         chosen = select_area_pairs(area_pairs, self.conf["max_areas"], self.conf["select_overlap"],

@@ -10,9 +10,9 @@ the same side of a pair already taken, and selection stops at ``max_areas``.
 
 Before that, :func:`support_screen` drops the proposals the whole-image matches speak
 against (``min_support``): a pair whose boxes show different things sends the matches that
-leave box0 elsewhere.  Indoor, DMESA + xfeat_lighterglue@640: 0.62 of the raw proposals are
-right; of those with support >= 0.5 and at least 3 matches joining the boxes, 0.9, with
-98 % of the right ones still there (issue 11's note).
+leave box0 elsewhere.  Indoor, DMESA + xfeat_lighterglue@640, 40 pairs: 0.54 of the raw
+proposals are right, 0.88 of those passing (support >= 0.5 and at least 3 matches joining
+the boxes); on the first 20 pairs 98 % of the right ones passed (issue 11's note).
 """
 
 from __future__ import annotations
@@ -23,7 +23,8 @@ import numpy as np
 
 from .boxes import parse_area_pairs, points_inside
 
-__all__ = ["select_area_pairs", "containment", "match_support", "support_counts", "support_screen"]
+__all__ = ["select_area_pairs", "containment", "match_support", "support_counts",
+           "support_from_counts", "support_screen"]
 
 
 def containment(boxes: np.ndarray) -> np.ndarray:
@@ -52,14 +53,18 @@ def support_counts(area_pairs: Any, global_matches) -> np.ndarray:
     return out
 
 
-def match_support(area_pairs: Any, global_matches, counts: np.ndarray | None = None) -> np.ndarray:
-    """Per area pair, how far the whole-image matches agree with it: ``(both + 1) /
-    (max(in0, in1) + 2)`` (:func:`support_counts`).  About 1 when what leaves box0 arrives in
-    box1 (and back); about 0 for boxes on different things; 0.5 without evidence (no match
-    in either box).  ``counts``: the counts when already computed."""
-    c = support_counts(area_pairs, global_matches) if counts is None else np.asarray(counts)
-    c = c.reshape(-1, 3).astype(np.float64)
+def support_from_counts(counts: np.ndarray) -> np.ndarray:
+    """``(both + 1) / (max(in0, in1) + 2)`` per row of :func:`support_counts`.  About 1 when
+    what leaves box0 arrives in box1 (and back); about 0 for boxes on different things; 0.5
+    without evidence (no match in either box)."""
+    c = np.asarray(counts).reshape(-1, 3).astype(np.float64)
     return (c[:, 0] + 1.0) / (np.maximum(c[:, 1], c[:, 2]) + 2.0)
+
+
+def match_support(area_pairs: Any, global_matches) -> np.ndarray:
+    """Per area pair, how far the whole-image matches agree with it
+    (:func:`support_from_counts` of :func:`support_counts`)."""
+    return support_from_counts(support_counts(area_pairs, global_matches))
 
 
 def support_screen(counts: np.ndarray, min_support: float | None, min_joining: int) -> np.ndarray:
@@ -69,7 +74,7 @@ def support_screen(counts: np.ndarray, min_support: float | None, min_joining: i
     c = np.asarray(counts).reshape(-1, 3)
     if min_support is None:
         return np.ones(len(c), dtype=bool)
-    return (match_support(None, None, counts=c) >= min_support) & (c[:, 0] >= min_joining)
+    return (support_from_counts(c) >= min_support) & (c[:, 0] >= min_joining)
 
 
 def select_area_pairs(area_pairs: Any, max_areas: int | None, overlap: float,
