@@ -18,8 +18,6 @@ import pytest
 
 from service_helpers import CHEAP, H_01, png, start_engine, start_server, texture
 
-#: sift on 960 x 720: a second or more on one thread (a replica's)
-SLOW = json.dumps({"size": 960})
 
 
 @pytest.fixture(scope="module", params=["embedded", "ray"])
@@ -87,28 +85,47 @@ def test_uploaded_image_is_matched_by_id_on_another_node(http, redis_server, tmp
     assert r.json()["image1"]["id"] == key and r.json()["matches"]["count"] > 50
 
 
+def cpu_seconds(pid: int) -> float:
+    """User + system CPU time of a live process (Linux /proc)."""
+    fields = open(f"/proc/{pid}/stat").read().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def computing_replica(pids: list[int], within_s: float = 60.0) -> int | None:
+    """The replica that is burning CPU now (a match runs in it), seen over 0.5 s samples."""
+    end = time.monotonic() + within_s
+    last = {p: cpu_seconds(p) for p in pids}
+    while time.monotonic() < end:
+        time.sleep(0.5)
+        now = {p: cpu_seconds(p) for p in pids}
+        busy = max(pids, key=lambda p: now[p] - last[p])
+        if now[busy] - last[busy] >= 0.3:  # 60 % of a core: a match, not Serve's housekeeping
+            return busy
+        last = now
+    return None
+
+
 def test_replica_killed_mid_request_fails_only_it(server, http):
     if server.engine != "ray":
         pytest.skip("a killed embedded worker: test_pool.py")
-    big = texture(720, 960, seed=5)
+    # sift on 1920 x 1440 takes seconds on a replica's one thread: the kill lands inside it
+    big = texture(1440, 1920, seed=5)
     files = {"image0": ("a.png", png(big)),
              "image1": ("b.png", png(cv2.warpAffine(big, cv2.getRotationMatrix2D(
-                 (480, 360), 2.0, 1.0), (960, 720))))}
+                 (960, 720), 2.0, 1.0), (1920, 1440))))}
     pids = [w["pid"] for w in http.get("/v1/info").json()["workers"] if w["ready"]]
     assert len(pids) == 2
     results = {}
 
     def slow(name):
-        results[name] = httpx.post(server.url + "/v1/match", files=files, data={"options": SLOW},
-                                   timeout=450)
+        results[name] = httpx.post(server.url + "/v1/match", files=files,
+                                   data={"options": json.dumps({"size": 1920})}, timeout=450)
     threads = [threading.Thread(target=slow, args=(n,)) for n in ("one", "two")]
     for t in threads:
         t.start()
-    end = time.monotonic() + 30
-    while metric(http, "a2pm_inflight") < 2 and time.monotonic() < end:
-        time.sleep(0.05)
-    time.sleep(0.3)  # decoded and sent: one on each replica (max_ongoing_requests 1)
-    os.kill(pids[0], signal.SIGKILL)
+    victim = computing_replica(pids)
+    assert victim is not None, "no replica started computing the match"
+    os.kill(victim, signal.SIGKILL)
     for t in threads:
         t.join(450)
     codes = sorted(r.status_code for r in results.values())
@@ -122,7 +139,7 @@ def test_replica_killed_mid_request_fails_only_it(server, http):
     end = time.monotonic() + 90  # Serve starts a replacement
     while time.monotonic() < end:
         now = [w for w in http.get("/v1/info").json()["workers"] if w["ready"]]
-        if len(now) == 2 and pids[0] not in {w["pid"] for w in now}:
+        if len(now) == 2 and victim not in {w["pid"] for w in now}:
             break
         time.sleep(0.5)
     else:
