@@ -12,6 +12,7 @@ of a whole image, the side of a square area crop.
 from __future__ import annotations
 
 import logging
+import threading
 import time
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -29,6 +30,7 @@ from .fusion import AreaFusion, FusionResult
 from .geometry import (Pose, check_estimator, check_intrinsics, estimate_fundamental,
                        estimate_pose, scale_intrinsics)
 from .image_io import check_image, longer_side_scale, resize_longer
+from .parallel import both
 from .point_matchers import Matches, available_matchers, get_matcher
 from .segmentation import get_segmenter
 
@@ -102,10 +104,15 @@ class Pipeline:
         self.device = resolve_device(device)
         self.cache = cache if cache is not None else Cache.disabled()
         self._built: dict[tuple, Any] = {}
+        self._parts_lock = threading.RLock()
 
     # -- parts, built once per distinct configuration -------------------------------------
     def _part(self, kind: str, name: str, conf: Mapping[str, Any] | None):
         key = (kind, name, tuple(sorted((conf or {}).items())))
+        with self._parts_lock:  # the two images of a pair may ask at once (a2pm.parallel)
+            return self._build(key, kind, name, conf)
+
+    def _build(self, key: tuple, kind: str, name: str, conf: Mapping[str, Any] | None):
         if key not in self._built:
             if kind == "matcher":
                 self._built[key] = get_matcher(name, conf, device=self.device, cache=self.cache)
@@ -170,6 +177,20 @@ class Pipeline:
             graph = AreaGraph.build(segmentation.boxes, image_size=(image.shape[1], image.shape[0]))
         return graph, hit
 
+    def _per_image(self, image: np.ndarray, am, pm, size: int, segmenter, segmenter_conf):
+        """One image's cached products for a match (its graph, the area matcher's maps, the
+        point matcher's whole-image features at ``size``) and their timings; the match then
+        finds them in the cache."""
+        timer = _Timer()
+        graph = None
+        if am is not None:
+            graph = self.graph(image, segmenter, segmenter_conf, timer)
+            with timer("area_matching"):
+                am.prepare(image)
+        with timer("point_matching"):
+            pm.prepare(resize_longer(image, size)[0])
+        return graph, timer
+
     # -- the whole pipeline ------------------------------------------------------------------
     def match(self, image0: np.ndarray, image1: np.ndarray, area: str | None = None,
               matcher: str | None = None, K0=None, K1=None, size: int | None = None,
@@ -212,13 +233,22 @@ class Pipeline:
         pairs, dropped = [], []
         fallback = False
         n_pairs = 0
+        am = None if area == "none" else self._part("area", area, area_conf)
+        if self.cache.enabled:  # the two images' own products at once (a2pm.parallel)
+            (g0, t0), (g1, t1) = both(
+                lambda: self._per_image(image0, am, pm, size, segmenter, segmenter_conf),
+                lambda: self._per_image(image1, am, pm, size, segmenter, segmenter_conf))
+            for stage in set(t0.timings) | set(t1.timings):  # wall time: they overlapped
+                timer.timings[stage] = max(t0.timings.get(stage, 0.0), t1.timings.get(stage, 0.0))
         if area == "none":
             with timer("point_matching"):
                 matches = match_whole(pm, image0, image1, size)
         else:
-            graph0, hits["segmentation0"] = self.graph(image0, segmenter, segmenter_conf, timer)
-            graph1, hits["segmentation1"] = self.graph(image1, segmenter, segmenter_conf, timer)
-            am = self._part("area", area, area_conf)
+            if self.cache.enabled:
+                (graph0, hits["segmentation0"]), (graph1, hits["segmentation1"]) = g0, g1
+            else:
+                graph0, hits["segmentation0"] = self.graph(image0, segmenter, segmenter_conf, timer)
+                graph1, hits["segmentation1"] = self.graph(image1, segmenter, segmenter_conf, timer)
             with timer("area_matching"):
                 pairs = am.match_areas(image0, image1, graph0, graph1)
             n_pairs = len(pairs)

@@ -53,7 +53,8 @@ def test_prepare_puts_the_default_matchers_features_in_the_cache(images, tmp_pat
     r = pipe.match(images[0], images[1], area="none")
     assert len(r.matches) > 20
     assert pm.feature_stats["extractions"] == before["extractions"]  # both from the cache
-    assert pm.feature_stats["hits"] == before["hits"] + 2
+    # found twice each: by the match's per-image step (a2pm.parallel), then by the match
+    assert pm.feature_stats["hits"] == before["hits"] + 4
     # XFeat*'s per-image features too (the default matcher's whole-image match of a warm pair)
     star = Pipeline({"matcher": "xfeat_star", "size": 320}, device="cpu", cache=Cache(tmp_path))
     assert star.prepare(images[0], "none") == {"features": False}

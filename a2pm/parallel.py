@@ -1,0 +1,65 @@
+"""Two independent jobs at once in one process, each on its share of torch's threads.
+
+The two images of a never-seen pair need the same per-image work (segmentation, DMESA's
+descriptor maps), and each image's work is many small tensor ops (the SAM decoder runs
+~1700 ops an image). torch's intra-op threads split each op and meet at a barrier after
+it; on the reference machine (2 vCPUs of a VM) those barriers cost more than the split
+gains, so 2 threads were no faster than 1 on these models (issue 13's note: the SAM
+decoder, XFeat+LighterGlue, XFeat*). Splitting at the job level instead, one image per
+thread with 1 torch thread each, keeps both cores busy without a barrier per op.
+
+:func:`both` runs two callables at once, each with ``torch.get_num_threads() // 2``
+threads (at least 1), and returns their results in order; with one torch thread, or
+``A2PM_PARALLEL_IMAGES=0``, it runs them one after the other. An exception of either
+propagates after both have ended. torch's thread count is per OS thread (an OpenMP
+setting), so the caller's own count is restored afterwards.
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+from typing import Any, Callable
+
+import torch
+
+__all__ = ["both", "parallel_enabled"]
+
+
+def parallel_enabled() -> bool:
+    """Whether :func:`both` runs its jobs at once (``A2PM_PARALLEL_IMAGES``, default on)."""
+    return os.environ.get("A2PM_PARALLEL_IMAGES", "1").strip().lower() not in ("0", "false", "no")
+
+
+def _with_threads(n: int, fn: Callable[[], Any]) -> Any:
+    before = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        return fn()
+    finally:
+        torch.set_num_threads(before)
+
+
+def both(fn0: Callable[[], Any], fn1: Callable[[], Any]) -> tuple[Any, Any]:
+    """``(fn0(), fn1())``, computed at once when there are at least 2 torch threads."""
+    total = torch.get_num_threads()
+    if total < 2 or not parallel_enabled():
+        return fn0(), fn1()
+    each = max(1, total // 2)
+    out: dict[str, Any] = {}
+
+    def second() -> None:
+        try:
+            out["value"] = _with_threads(each, fn1)
+        except BaseException as exc:  # noqa: BLE001 - re-raised in the caller's thread
+            out["error"] = exc
+
+    worker = threading.Thread(target=second, name="a2pm-image1", daemon=True)
+    worker.start()
+    try:
+        first = _with_threads(each, fn0)
+    finally:
+        worker.join()
+    if "error" in out:
+        raise out["error"]
+    return first, out["value"]

@@ -1,0 +1,85 @@
+"""The two images of a pair prepared at once (a2pm.parallel): both jobs run together on
+half the torch threads each, errors come back, the caller's threads are restored, and a
+cached match prepares both images concurrently to the same segmentations."""
+
+import json
+import threading
+
+import numpy as np
+import pytest
+import torch
+
+from a2pm.cache import Cache
+from a2pm.image_io import read_image
+from a2pm.parallel import both
+from a2pm.pipeline import Pipeline
+
+
+@pytest.fixture
+def two_threads():
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    yield
+    torch.set_num_threads(before)
+
+
+def test_both_runs_the_two_jobs_at_once_on_half_the_threads(two_threads):
+    meet = threading.Barrier(2, timeout=20)  # broken unless both jobs are running together
+
+    def job(tag):
+        meet.wait()
+        return tag, torch.get_num_threads(), threading.current_thread().name
+
+    (t0, n0, name0), (t1, n1, name1) = both(lambda: job("a"), lambda: job("b"))
+    assert (t0, t1) == ("a", "b") and n0 == n1 == 1 and name0 != name1
+    assert torch.get_num_threads() == 2  # the caller's count is back
+
+
+def test_both_is_sequential_when_switched_off_or_on_one_thread(two_threads, monkeypatch):
+    monkeypatch.setenv("A2PM_PARALLEL_IMAGES", "0")
+    order = []
+    both(lambda: order.append(("a", threading.current_thread().name)),
+         lambda: order.append(("b", threading.current_thread().name)))
+    me = threading.current_thread().name
+    assert order == [("a", me), ("b", me)]
+    monkeypatch.delenv("A2PM_PARALLEL_IMAGES")
+    torch.set_num_threads(1)
+    assert both(torch.get_num_threads, torch.get_num_threads) == (1, 1)
+
+
+def test_an_error_of_either_job_reaches_the_caller_after_both_ended(two_threads):
+    ended = []
+
+    def slow_ok():
+        threading.Event().wait(0.3)
+        ended.append("ok")
+        return 1
+
+    def fail():
+        raise ValueError("image 1 is broken")
+
+    with pytest.raises(ValueError, match="image 1 is broken"):
+        both(slow_ok, fail)
+    with pytest.raises(ValueError, match="image 1 is broken"):
+        both(fail, slow_ok)
+    assert ended == ["ok", "ok"] and torch.get_num_threads() == 2
+
+
+def test_a_cached_match_prepares_both_images_at_once_to_the_same_areas(tmp_path, data_dir,
+                                                                       two_threads):
+    root = data_dir / "rgbd"
+    row = json.loads((root / "pairs.jsonl").read_text().splitlines()[0])
+    a, b = read_image(root / row["image0"]), read_image(root / row["image1"])
+    pipe = Pipeline({"area": "dmesa", "matcher": "sift"}, cache=Cache(tmp_path / "cache"))
+    first = pipe.match(a, b)
+    assert first.cache_hits == {"segmentation0": False, "segmentation1": False}
+    again = pipe.match(a, b)
+    assert again.cache_hits == {"segmentation0": True, "segmentation1": True}
+    assert np.array_equal(again.matches.points0, first.matches.points0)
+    # what the two threads computed (1 torch thread each) is what one thread computes alone
+    seg = pipe._part("segmenter", "mobilesam", None)
+    for image in (a, b):
+        cached, hit = pipe.segment(image)
+        alone = seg.segment(image)
+        assert hit and np.array_equal(cached.boxes, alone.boxes)
+        assert np.allclose(cached.scores, alone.scores, atol=1e-4)
