@@ -208,12 +208,14 @@ def test_resume_after_a_killed_run(fountain, tmp_path):
     proc = subprocess.Popen([sys.executable, "-m", "a2pm.cli", *map(str, args)], env=env,
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     deadline = time.monotonic() + 300
-    while time.monotonic() < deadline and not list((out / "pairs").glob("*.npz")):
+    def stored():  # whole pairs only: a pair being written is a ".tmp-*.npz" until renamed
+        return [p for p in (out / "pairs").glob("*.npz") if not p.name.startswith(".tmp-")]
+    while time.monotonic() < deadline and not stored():
         assert proc.poll() is None, proc.stderr.read().decode()
         time.sleep(0.01)
     proc.send_signal(signal.SIGKILL)
     proc.wait()
-    done = {p: p.stat().st_mtime_ns for p in (out / "pairs").glob("*.npz")}
+    done = {p: p.stat().st_mtime_ns for p in stored()}
     assert 1 <= len(done) < 10 and not (out / "database.db").exists()
     for p in done:  # every stored pair is whole
         np.load(p)["points0"]
