@@ -2,11 +2,11 @@
 
 The two images of a never-seen pair need the same per-image work (segmentation, DMESA's
 descriptor maps), and each image's work is many small tensor ops (the SAM decoder runs
-~1700 ops an image). torch's intra-op threads split each op and meet at a barrier after
-it; on the reference machine (2 vCPUs of a VM) those barriers cost more than the split
-gains, so 2 threads were no faster than 1 on these models (issue 13's note: the SAM
-decoder, XFeat+LighterGlue, XFeat*). Splitting at the job level instead, one image per
-thread with 1 torch thread each, keeps both cores busy without a barrier per op.
+hundreds of ops a prompt batch). torch's intra-op threads split each op and meet at a
+barrier after it; on the reference machine (2 vCPUs of a VM) 2 torch threads were no
+faster than 1 on the SAM decoder and XFeat* (issue 13's note), while one image per
+thread with 1 torch thread each kept both cores busy: two segmentations took 7.7-8.7 s
+at once against 9.4-14.0 s one after the other.
 
 :func:`both` runs two callables at once, each with ``torch.get_num_threads() // 2``
 threads (at least 1), and returns their results in order; with one torch thread, or
