@@ -8,7 +8,7 @@
 ARG BASE=python:3.11-slim
 FROM ${BASE}
 
-ENV DEBIAN_FRONTEND=noninteractive PYTHONUNBUFFERED=1 A2PM_CACHE_DIR=/cache \
+ENV DEBIAN_FRONTEND=noninteractive PYTHONUNBUFFERED=1 A2PM_CACHE_DIR=/cache A2PM_ONNX_DIR=/app/onnx \
     PATH=/app/.venv/bin:$PATH
 # a CUDA base has no Python 3.11: take it from the distribution (python:3.11-slim has it already)
 RUN if ! command -v python3.11 >/dev/null; then \
@@ -25,6 +25,8 @@ COPY a2pm a2pm
 COPY service service
 COPY clients clients
 RUN PYTHON=python3.11 bash scripts/install.sh
+# MobileSAM's ONNX graphs (the CPU preset's runtime), exported from the installed weights
+RUN .venv/bin/python -m a2pm.segmentation.onnx_runtime
 COPY deploy deploy
 
 VOLUME /cache

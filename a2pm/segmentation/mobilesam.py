@@ -16,6 +16,7 @@ import torch
 from ..errors import ConfigError
 from .encoder import encode_tinyvit
 from .models import file_digest, load_mobilesam, mobilesam_checkpoint
+from .generator import AreaGenerator
 from .point_grid import GRID_CONF, PointGridSegmenter
 
 __all__ = ["MobileSamSegmenter"]
@@ -27,6 +28,7 @@ class MobileSamSegmenter(PointGridSegmenter):
         **GRID_CONF,
         "encoder_side": 1024,  # MobileSAM / SAM: the image resized to a longer side of 1024
         "pad_square": True,    # MobileSAM / SAM: zero-padded to a 1024x1024 square
+        "runtime": "torch",    # "torch" or "onnx" (CPU only: encoder and decoder by ONNX Runtime)
     }
     presets: ClassVar[Mapping[str, Mapping[str, Any]]] = {
         # CPU, chosen from the table of `a2pm bench segment`: the 640x480 image encoded as it
@@ -34,7 +36,9 @@ class MobileSamSegmenter(PointGridSegmenter):
         # coarser masks (stability .95 keeps 54% of the stock boxes here, .86 keeps 88%)
         "fast": {"encoder_side": 640, "pad_square": False, "mask_stride": 8,
                  "points_per_side": 16, "points_per_batch": 16,
-                 "pred_iou_thresh": 0.8, "stability_thresh": 0.86},
+                 "pred_iou_thresh": 0.8, "stability_thresh": 0.86,
+                 # bench (issue 13): ONNX Runtime, encoder 1.35x and decoder 1.28x torch's speed
+                 "runtime": "onnx"},
         # GPU: the stock geometry, thresholds and the paper's 32x32 grid
         "quality": {"encoder_side": 1024, "pad_square": True, "mask_stride": 4,
                     "points_per_side": 32, "points_per_batch": 128,
@@ -47,6 +51,12 @@ class MobileSamSegmenter(PointGridSegmenter):
         if not isinstance(side, int) or not 64 <= side <= 2048 or side % 16:
             raise ConfigError(f"encoder_side must be a multiple of 16 in [64, 2048], got {side!r}",
                               field="encoder_side")
+        runtime = conf["runtime"]
+        if runtime not in ("torch", "onnx"):
+            raise ConfigError(f"runtime must be 'torch' or 'onnx', got {runtime!r}", field="runtime")
+        if runtime == "onnx" and self.device.type != "cpu":
+            raise ConfigError(f"runtime 'onnx' runs on the CPU only, not on {self.device}; "
+                              "use runtime 'torch' there", field="runtime")
 
     def _weights(self) -> Path:
         return Path(self.conf["checkpoint"]) if self.conf["checkpoint"] else mobilesam_checkpoint()
@@ -65,6 +75,16 @@ class MobileSamSegmenter(PointGridSegmenter):
     def _encoder(self, sam: torch.nn.Module) -> Callable[[torch.Tensor], torch.Tensor]:
         encoder = sam.image_encoder
         return lambda x: encode_tinyvit(encoder, x)
+
+    def _accelerate(self, generator: AreaGenerator) -> AreaGenerator:
+        if self.conf["runtime"] != "onnx":
+            return generator
+        from .onnx_runtime import OnnxDecoder, OnnxEncoder
+
+        version = self.model_version
+        generator.encode = OnnxEncoder(generator.sam.image_encoder, version)
+        generator.decoder = OnnxDecoder(generator.decoder, self.conf["points_per_batch"], version)
+        return generator
 
     def _geometry(self) -> tuple[int, bool]:
         return self.conf["encoder_side"], self.conf["pad_square"]

@@ -83,8 +83,13 @@ class PointGridSegmenter(Segmenter):
                 skip_covered=c["skip_covered"], refine_levels=c["refine_levels"],
                 max_area_fraction=c["max_area_fraction"])
             side, pad = self._geometry()
-            self._generator = AreaGenerator(sam, settings, self._encoder(sam), side, pad)
+            self._generator = self._accelerate(
+                AreaGenerator(sam, settings, self._encoder(sam), side, pad))
         return self._generator
+
+    def _accelerate(self, generator: AreaGenerator) -> AreaGenerator:
+        """Hook: swap the generator's encoder or decoder for a faster runtime."""
+        return generator
 
     def load(self) -> "PointGridSegmenter":
         self.generator()
