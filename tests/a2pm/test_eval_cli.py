@@ -8,6 +8,7 @@ from pathlib import Path
 
 import pytest
 
+from a2pm.cli import main
 from a2pm.eval import find_sets, json_safe
 from a2pm.errors import DataError
 
@@ -91,39 +92,45 @@ def test_infinite_errors_are_written_as_null():
     json.dumps(doc, allow_nan=False)
 
 
-def bad_run(tmp_path, *args):
+def bad_run(tmp_path, capsys, *args):
+    """``a2pm eval`` on bad input, in this process (the error path is the same as from the
+    shell, which the other tests here run; a process each would cost the import 11 times)."""
     out = tmp_path / "never.json"
-    r = run_cli("eval", *args, "--json", str(out))
-    assert r.returncode == 2, (r.returncode, r.stderr)
-    lines = r.stderr.strip().splitlines()
-    assert len(lines) == 1 and "Traceback" not in r.stderr, r.stderr
+    try:
+        rc = main(["eval", *map(str, args), "--json", str(out)])
+    except SystemExit as exc:  # argparse's own refusals
+        rc = exc.code
+    err = capsys.readouterr().err
+    assert rc == 2, (rc, err)
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in err, err
     assert not out.exists()
     return lines[0]
 
 
-def test_bad_input_one_line_exit_2_nothing_written(data_dir, tmp_path):
+def test_bad_input_one_line_exit_2_nothing_written(data_dir, tmp_path, capsys):
     good = subset(data_dir, "kitti00", ["kitti00_0_1"], tmp_path / "good")
-    msg = bad_run(tmp_path, "--data", str(tmp_path / "nowhere"), "--matcher", "sift")
+    msg = bad_run(tmp_path, capsys, "--data", str(tmp_path / "nowhere"), "--matcher", "sift")
     assert "no such folder" in msg
     empty = tmp_path / "empty"
     empty.mkdir()
-    assert "no pairs.jsonl" in bad_run(tmp_path, "--data", str(empty), "--matcher", "sift")
-    msg = bad_run(tmp_path, "--data", str(good), "--matcher", "superglue")
+    assert "no pairs.jsonl" in bad_run(tmp_path, capsys, "--data", str(empty), "--matcher", "sift")
+    msg = bad_run(tmp_path, capsys, "--data", str(good), "--matcher", "superglue")
     assert "superglue" in msg and "sift" in msg
-    assert "positive" in bad_run(tmp_path, "--data", str(good), "--matcher", "sift", "--size", "0")
-    assert "positive" in bad_run(tmp_path, "--data", str(good), "--matcher", "sift", "--size", "-5")
-    msg = bad_run(tmp_path, "--data", str(good), "--matcher", "sift", "--area", "magic")
+    assert "positive" in bad_run(tmp_path, capsys, "--data", str(good), "--matcher", "sift", "--size", "0")
+    assert "positive" in bad_run(tmp_path, capsys, "--data", str(good), "--matcher", "sift", "--size", "-5")
+    msg = bad_run(tmp_path, capsys, "--data", str(good), "--matcher", "sift", "--area", "magic")
     assert "magic" in msg and "none" in msg
 
     malformed = subset(data_dir, "kitti00", ["kitti00_0_1"], tmp_path / "malformed")
     (malformed / "pairs.jsonl").write_text('{"id": "x", "kind": "pose", "image0": \n')
-    assert "line 1" in bad_run(tmp_path, "--data", str(malformed), "--matcher", "sift")
+    assert "line 1" in bad_run(tmp_path, capsys, "--data", str(malformed), "--matcher", "sift")
 
     nokey = subset(data_dir, "kitti00", ["kitti00_0_1"], tmp_path / "nokey")
     row = json.loads((nokey / "pairs.jsonl").read_text())
     del row["K1"]
     (nokey / "pairs.jsonl").write_text(json.dumps(row) + "\n")
-    assert "K1" in bad_run(tmp_path, "--data", str(nokey), "--matcher", "sift")
+    assert "K1" in bad_run(tmp_path, capsys, "--data", str(nokey), "--matcher", "sift")
 
     unreadable = tmp_path / "unreadable"
     unreadable.mkdir()
@@ -131,12 +138,12 @@ def test_bad_input_one_line_exit_2_nothing_written(data_dir, tmp_path):
     row["K1"] = row["K0"]
     row["image0"] = row["image1"] = "a.png"
     (unreadable / "pairs.jsonl").write_text(json.dumps(row) + "\n")
-    msg = bad_run(tmp_path, "--data", str(unreadable), "--matcher", "sift")
+    msg = bad_run(tmp_path, capsys, "--data", str(unreadable), "--matcher", "sift")
     assert "a.png" in msg and "decode" in msg
     # a file with an image signature but truncated data fails during the run, still in one line
     png = (data_dir / "kitti00" / "image_0" / "000000.png").read_bytes()
     (unreadable / "a.png").write_bytes(png[:200])
-    msg = bad_run(tmp_path, "--data", str(unreadable), "--matcher", "sift")
+    msg = bad_run(tmp_path, capsys, "--data", str(unreadable), "--matcher", "sift")
     assert "a.png" in msg and "decode" in msg
 
 
@@ -157,7 +164,7 @@ def test_every_shared_set_loads(data_dir):
     assert len(sets["stereo_rectified"].pairs) == 42
 
 
-def test_results_page_with_saved_runs_and_the_comparison(data_dir, tmp_path):
+def test_results_page_with_saved_runs_and_the_comparison(data_dir, tmp_path, capsys):
     """`a2pm results --runs-dir`: each run saved as it finishes, reused on the next
     invocation; --saved-only renders what is saved and names what is not."""
     sub = subset(data_dir, "kitti00", ["kitti00_0_1", "kitti00_1_2"], tmp_path / "kitti00")
@@ -181,13 +188,13 @@ def test_results_page_with_saved_runs_and_the_comparison(data_dir, tmp_path):
     assert 0 <= doc["summary"]["raw_precision"] <= 1 and all(
         len(p["raw_right"]) >= len(p["right"]) for p in doc["pairs"])
     stamp = (runs / saved[0]).stat().st_mtime_ns
-    again = run_cli(*args[:4], "sift", "xfeat", *args[5:], "--saved-only")
-    assert again.returncode == 0, again.stderr
+    # in this process: rendering saved runs only (the first run went through the shell)
+    assert main([*args[:4], "sift", "xfeat", *args[5:], "--saved-only"]) == 0, capsys.readouterr()
     assert (runs / saved[0]).stat().st_mtime_ns == stamp          # reused, not redone
     assert ("Not run (no saved result): kitti00 none+xfeat@320, kitti00 dmesa+xfeat@320, "
             "kitti00 mesa+xfeat@320") in page.read_text()
-    bad = run_cli("results", "--data", str(sub), "--saved-only", "--out", str(page))
-    assert bad.returncode == 2 and "--saved-only needs --runs-dir" in bad.stderr
+    assert main(["results", "--data", str(sub), "--saved-only", "--out", str(page)]) == 2
+    assert "--saved-only needs --runs-dir" in capsys.readouterr().err
 
 
 def test_bench_match_mesa_reports_mesa_against_dmesa_the_pruning_and_the_cold_pair(data_dir,

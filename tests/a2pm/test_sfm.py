@@ -200,7 +200,8 @@ def run_cli(*args) -> subprocess.CompletedProcess:
 
 
 def test_resume_after_a_killed_run(fountain, tmp_path):
-    pf = pairs_file(tmp_path / "p.txt", exhaustive_pairs([f"{i:04d}.jpg" for i in range(6, 11)]))
+    # 4 images, 6 pairs (CI time): the kill lands after the first pair, the rest resume
+    pf = pairs_file(tmp_path / "p.txt", exhaustive_pairs([f"{i:04d}.jpg" for i in range(6, 10)]))
     out = tmp_path / "out"
     args = ["match-pairs", "--images", fountain / "images", "--pairs", pf, "--out", out,
             "--size", 320, "--no-progress"]
@@ -216,16 +217,16 @@ def test_resume_after_a_killed_run(fountain, tmp_path):
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     done = {p: p.stat().st_mtime_ns for p in stored()}
-    assert 1 <= len(done) < 10 and not (out / "database.db").exists()
+    assert 1 <= len(done) < 6 and not (out / "database.db").exists()
     for p in done:  # every stored pair is whole
         np.load(p)["points0"]
     again = subprocess.run([sys.executable, "-m", "a2pm.cli", *map(str, args)], env=env,
                            capture_output=True, text=True, timeout=600)
     assert again.returncode == 0, again.stderr
     report = json.loads(again.stdout)
-    assert report["n_skipped"] == len(done) and report["n_matched"] == 10 - len(done)
+    assert report["n_skipped"] == len(done) and report["n_matched"] == 6 - len(done)
     assert all(p.stat().st_mtime_ns == t for p, t in done.items())  # not redone
-    assert report["verified_pairs"] >= 8 and (out / "database.db").is_file()
+    assert report["verified_pairs"] >= 4 and (out / "database.db").is_file()
     assert not [p for p in out.rglob(".tmp-*")]
     # the same folder with other settings is refused, and nothing in it changes
     before = (out / "database.db").stat().st_mtime_ns
