@@ -94,7 +94,7 @@ def test_infinite_errors_are_written_as_null():
 
 def bad_run(tmp_path, capsys, *args):
     """``a2pm eval`` on bad input, in this process (the error path is the same as from the
-    shell, which the other tests here run; a process each would cost the import 11 times)."""
+    shell, which the other tests here run; a process each would cost the import 10 times)."""
     out = tmp_path / "never.json"
     try:
         rc = main(["eval", *map(str, args), "--json", str(out)])
