@@ -37,7 +37,8 @@ class MobileSamSegmenter(PointGridSegmenter):
         "fast": {"encoder_side": 640, "pad_square": False, "mask_stride": 8,
                  "points_per_side": 16, "points_per_batch": 16,
                  "pred_iou_thresh": 0.8, "stability_thresh": 0.86,
-                 # bench (issue 13): ONNX Runtime, encoder 1.35x and decoder 1.28x torch's speed
+                 # bench (issue 13): ONNX Runtime, an image 4.87 s against torch's 5.27 s (2
+                 # threads), 7.55 against 9.76 s (1 thread), the same boxes
                  "runtime": "onnx"},
         # GPU: the stock geometry, thresholds and the paper's 32x32 grid
         "quality": {"encoder_side": 1024, "pad_square": True, "mask_stride": 4,

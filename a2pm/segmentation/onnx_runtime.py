@@ -1,11 +1,12 @@
 """MobileSAM's encoder and our mask decoder run by ONNX Runtime on the CPU.
 
-Measured on 2 vCPUs (issue 13): at 640x480 ONNX Runtime runs the TinyViT encoder
-1.35x and the fast mask decoder 1.28x faster than torch eager, outputs within
-1e-5 (tests/a2pm/test_segmentation_onnx.py holds them to a stated tolerance).
+Measured on 2 vCPUs (issue 13), a 640x480 image: 4.87 s against torch's 5.27 s on
+2 threads, 7.55 s against 9.76 s on 1 (the thread count of each image when a pair's
+two run at once), the same boxes on 14 dev images; tests/a2pm/test_segmentation_onnx.py
+holds the outputs to a stated tolerance.
 
 The graphs are not shipped: at first use each one is exported from the weights
-the package installed (torch's TorchScript exporter, about 10 s) into
+the package installed (torch's TorchScript exporter, about 13 s) into
 :func:`onnx_dir`, named by a digest of everything baked into it (weights,
 input shape, decoder batch and mask stride, torch and exporter versions), written
 to a temporary file and renamed into place, so concurrent workers never read half
@@ -176,6 +177,32 @@ class _Encode(torch.nn.Module):
         return encode_tinyvit(self.encoder, x)
 
 
+class _Graphs:
+    """The graphs of one model, one per ``spec`` (the shapes and settings baked in)."""
+
+    def __init__(self, name: str, weights_version: str, directory: Path | None):
+        self.name = name
+        self.weights_version = weights_version
+        self.directory = directory
+        self.by_spec: dict[tuple, OnnxGraph] = {}
+        self._lock = threading.Lock()
+
+    def get(self, spec: tuple, module: Callable[[], torch.nn.Module], example: Callable[[], tuple],
+            inputs: Sequence[str], outputs: Sequence[str]) -> OnnxGraph:
+        with self._lock:
+            g = self.by_spec.get(spec)
+            if g is None:
+                key = "|".join(map(str, (self.name, EXPORT_VERSION, self.weights_version, spec,
+                                         torch.__version__, OPSET)))
+                g = OnnxGraph(self.name, key, _export_to(module(), example(), inputs, outputs),
+                              inputs, self.directory)
+                self.by_spec[spec] = g
+        return g
+
+    def values(self):
+        return self.by_spec.values()
+
+
 class OnnxEncoder:
     """``encode(x)`` of :class:`~a2pm.segmentation.generator.AreaGenerator` for TinyViT:
     a graph per input shape."""
@@ -183,25 +210,13 @@ class OnnxEncoder:
     def __init__(self, encoder: torch.nn.Module, weights_version: str,
                  directory: Path | None = None):
         self.module = _Encode(encoder).eval()
-        self.weights_version = weights_version
-        self.directory = directory
-        self.graphs: dict[tuple[int, ...], OnnxGraph] = {}
-        self._lock = threading.Lock()
-
-    def graph(self, shape: tuple[int, ...]) -> OnnxGraph:
-        with self._lock:
-            g = self.graphs.get(shape)
-            if g is None:
-                key = "|".join(map(str, ("tinyvit", EXPORT_VERSION, self.weights_version, shape,
-                                         torch.__version__, OPSET)))
-                example = (torch.zeros(shape),)
-                g = OnnxGraph("tinyvit", key, _export_to(self.module, example, ["x"], ["embedding"]),
-                              ["x"], self.directory)
-                self.graphs[shape] = g
-        return g
+        self.graphs = _Graphs("tinyvit", weights_version, directory)
 
     def __call__(self, x: torch.Tensor) -> torch.Tensor:
-        (emb,) = self.graph(tuple(x.shape)).run(x.detach().cpu().numpy())
+        shape = tuple(x.shape)
+        graph = self.graphs.get(shape, lambda: self.module, lambda: (torch.zeros(shape),),
+                                ["x"], ["embedding"])
+        (emb,) = graph.run(x.detach().cpu().numpy())
         return torch.from_numpy(emb)
 
 
@@ -229,28 +244,17 @@ class OnnxDecoder:
                  directory: Path | None = None):
         self.decoder = decoder
         self.batch = int(batch)
-        self.weights_version = weights_version
-        self.directory = directory
-        self.graphs: dict[tuple, OnnxGraph] = {}
-        self._lock = threading.Lock()
+        self.graphs = _Graphs("fast_mask_decoder", weights_version, directory)
         self.prepare = decoder.prepare
         self.points_tensor = decoder.points_tensor
         self.mask_stride = decoder.mask_stride
 
     def graph(self, ctx: DecoderContext) -> OnnxGraph:
         spec = (ctx.grid, ctx.input_side, self.batch, self.mask_stride)
-        with self._lock:
-            g = self.graphs.get(spec)
-            if g is None:
-                key = "|".join(map(str, ("fast_mask_decoder", EXPORT_VERSION, self.weights_version,
-                                         spec, torch.__version__, OPSET)))
-                module = _Decode(self.decoder, ctx.grid, ctx.input_side)
-                example = (*(getattr(ctx, n) for n in _CTX), torch.zeros(self.batch, 2))
-                g = OnnxGraph("fast_mask_decoder", key,
-                              _export_to(module, example, [*_CTX, "points"], ["masks", "iou"]),
-                              [*_CTX, "points"], self.directory)
-                self.graphs[spec] = g
-        return g
+        return self.graphs.get(
+            spec, lambda: _Decode(self.decoder, ctx.grid, ctx.input_side),
+            lambda: (*(getattr(ctx, n) for n in _CTX), torch.zeros(self.batch, 2)),
+            [*_CTX, "points"], ["masks", "iou"])
 
     def decode(self, ctx: DecoderContext, points: torch.Tensor,
                ) -> tuple[torch.Tensor, torch.Tensor]:
