@@ -22,6 +22,8 @@ loaded (a running service).  Plain matching is timed the same way
 
 from __future__ import annotations
 
+import argparse
+
 import tempfile
 import time
 from collections import defaultdict
@@ -40,7 +42,10 @@ __all__ = ["register", "bench_match"]
 def bench_match(data: str, matcher: str = "xfeat_star", area: str = "dmesa", size: int = 640,
                 limit: int | None = None, device="auto", repeats: int = 1,
                 max_areas: int | None = None, mesa_similarity: str | None = None,
-                cold: bool = False) -> dict:
+                cold: bool = False, crop_keypoints="default") -> dict:
+    """Plain against A2PM, warm, in one process.  ``crop_keypoints``: the fusion's share
+    (``"default"``: its default; None: the whole budget); for a LightGlue matcher cut to a
+    share, A2PM with the whole crop budget is timed too (``whole_budget_*``)."""
     from ..fusion import default_conf as fusion_defaults
     from ..pipeline import Pipeline, match_whole
 
@@ -51,6 +56,10 @@ def bench_match(data: str, matcher: str = "xfeat_star", area: str = "dmesa", siz
     scratch = tempfile.TemporaryDirectory(prefix="a2pm-bench-")
     pipeline = Pipeline(device=device, cache=Cache(scratch.name))
     fusion_conf = {} if max_areas is None else {"max_areas": max_areas}
+    if crop_keypoints != "default":
+        fusion_conf["crop_keypoints"] = crop_keypoints
+    share = fusion_conf.get("crop_keypoints", fusion_defaults["crop_keypoints"])
+    whole_too = share is not None and pm.quadratic_in_keypoints
     mesa_conf = {} if mesa_similarity is None else {"similarity": mesa_similarity}
     area_conf = mesa_conf if area == "mesa" else None
 
@@ -61,7 +70,11 @@ def bench_match(data: str, matcher: str = "xfeat_star", area: str = "dmesa", siz
     for a, b in images:  # warm: models, caches
         match_whole(pm, a, b, size)
         a2pm(a, b)
-    bare, plain, full, area_s, n_areas = [], [], [], [], []
+    if whole_too:
+        for a, b in images:
+            pipeline.match(a, b, area=area, matcher=matcher, size=size, area_conf=area_conf,
+                           fusion_conf={**fusion_conf, "crop_keypoints": None})
+    bare, plain, full, area_s, n_areas, whole = [], [], [], [], [], []
     stages: dict[str, list[float]] = defaultdict(list)
     for _ in range(repeats):
         for a, b in images:
@@ -78,7 +91,17 @@ def bench_match(data: str, matcher: str = "xfeat_star", area: str = "dmesa", siz
             for k, v in r.timings.items():
                 stages[k].append(v)
             area_s.append(r.timings.get("area_matching", 0.0))
+            if whole_too:
+                t0 = time.perf_counter()
+                pipeline.match(a, b, area=area, matcher=matcher, size=size, area_conf=area_conf,
+                               fusion_conf={**fusion_conf, "crop_keypoints": None})
+                whole.append(time.perf_counter() - t0)
     p, f = float(np.mean(plain)), float(np.mean(full))
+    if whole_too:
+        extra_whole = {"whole_budget_seconds_per_pair": float(np.mean(whole)),
+                       "whole_budget_ratio": float(np.mean(whole)) / p}
+    else:
+        extra_whole = {}
     extra = _mesa_against_dmesa(pipeline, images, repeats, mesa_conf) if area == "mesa" else {}
     stats = pipeline.cache.stats()
     if cold:
@@ -93,7 +116,7 @@ def bench_match(data: str, matcher: str = "xfeat_star", area: str = "dmesa", siz
             "area_pairs_found_per_pair": float(np.mean([n for n, _ in n_areas])),
             "area_pairs_matched_per_pair": float(np.mean([k for _, k in n_areas])),
             "max_areas": fusion_conf.get("max_areas", fusion_defaults["max_areas"]),
-            "cache": stats, **extra}
+            "crop_keypoints": share, "cache": stats, **extra_whole, **extra}
 
 
 def _cold(pipeline, images, repeats: int, matcher: str, size: int, a2pm) -> dict:
@@ -154,17 +177,21 @@ def cmd_bench_match(args) -> int:
     from .cli import write_json_atomic
     out = bench_match(args.data, args.matcher, args.area, args.size, args.limit, args.device,
                       max_areas=args.max_areas, mesa_similarity=args.mesa_similarity,
-                      cold=args.cold)
+                      cold=args.cold,
+                      crop_keypoints=getattr(args, "crop_keypoints", "default"))
     rows = [["matcher call " + out["matcher"], 1000 * out["matcher_seconds_per_pair"],
              out["matcher_seconds_per_pair"] / out["plain_seconds_per_pair"]],
             ["plain " + out["matcher"] + " (pipeline, area none)", 1000 * out["plain_seconds_per_pair"], 1.0],
             [f"{out['area']} + {out['matcher']}", 1000 * out["a2pm_seconds_per_pair"], out["ratio"]]]
+    if "whole_budget_seconds_per_pair" in out:
+        rows.append([f"{out['area']} + {out['matcher']}, crops with the whole keypoint budget",
+                     1000 * out["whole_budget_seconds_per_pair"], out["whole_budget_ratio"]])
     print(format_table(["method", "ms/pair", "x plain"], rows))
     print()
     print(format_table(["stage (A2PM)", "ms/pair"],
                        [[k, 1000 * v] for k, v in out["stages"].items()]))
     print(f"\narea matching {1000 * out['area_seconds_per_pair']:.0f} ms/pair "
-          f"(target <= 500), A2PM / plain = {out['ratio']:.2f} (target <= 3), {out['n_pairs']} pairs; "
+          f"(target <= 300), A2PM / plain = {out['ratio']:.2f} (target <= 2), {out['n_pairs']} pairs; "
           f"area pairs found {out['area_pairs_found_per_pair']:.1f}, point-matched "
           f"{out['area_pairs_matched_per_pair']:.1f} per pair (max_areas {out['max_areas']})")
     if "mesa_over_dmesa" in out:
@@ -189,6 +216,18 @@ def cmd_bench_match(args) -> int:
     return 0
 
 
+def _share_or_none(text: str):
+    if text.lower() == "none":
+        return None
+    try:
+        value = float(text)
+    except ValueError:
+        value = float("nan")
+    if not 0.0 < value <= 1.0:
+        raise argparse.ArgumentTypeError(f"must be a share in (0, 1] or 'none', got {text!r}")
+    return value
+
+
 def register(commands, bench) -> None:
     from .cli import positive_int
     from ..area_matchers.mesa import SIMILARITIES
@@ -200,6 +239,10 @@ def register(commands, bench) -> None:
     p.add_argument("--size", type=positive_int, default=640)
     p.add_argument("--limit", type=positive_int, default=None, help="first N pairs only")
     p.add_argument("--device", default="auto")
+    p.add_argument("--crop-keypoints", type=_share_or_none, default=argparse.SUPPRESS,
+                   metavar="SHARE",
+                   help="the crops' share of a LightGlue matcher's keypoints, or 'none' for the "
+                        "whole budget (default: the fusion's, 0.25)")
     p.add_argument("--max-areas", type=positive_int, default=None,
                    help="area pairs point-matched per image pair (default: the fusion's, 2)")
     p.add_argument("--mesa-similarity", choices=SIMILARITIES, default=None,

@@ -13,11 +13,12 @@ from ..image_io import check_image, resize_longer
 from ..point_matchers.base import Matches
 from ._conf import make_conf
 from .boxes import clip_box, parse_area_pairs, points_inside
-from .crop import Crop, crop_area
+from .crop import Crop, crop_area, pm_input_size
 
 log = logging.getLogger(__name__)
 
-__all__ = ["AreaPairMatches", "match_area_pairs", "match_area_pairs_detailed", "match_global"]
+__all__ = ["AreaPairMatches", "crop_budget", "match_area_pairs", "match_area_pairs_detailed",
+           "match_global"]
 
 
 @dataclass(frozen=True)
@@ -54,6 +55,40 @@ def _run_matcher(matcher, pairs: list, batch_size: int) -> list[Matches]:
     return out
 
 
+#: the fewest keypoints a crop's budget goes down to (choice: LightGlue needs a few hundred
+#: candidates to find a pair's hundred-odd matches)
+MIN_CROP_KEYPOINTS = 256
+
+
+def crop_budget(matcher, a: Crop, b: Crop, size: int, aspect_ratio: float,
+                share: float | None) -> int | None:
+    """The ``max_keypoints`` of a crop pair (None: the matcher's own).
+
+    Only for a matcher whose pair step is quadratic in keypoints: ``share`` of its budget
+    at the full PM input (``pm_input_size(size, aspect_ratio)`` pixels), in proportion to
+    the larger crop's pixels below it, at least :data:`MIN_CROP_KEYPOINTS`, rounded to 64.
+    """
+    if share is None or not getattr(matcher, "quadratic_in_keypoints", False) \
+            or "max_keypoints" not in matcher.conf:
+        return None
+    full_w, full_h = pm_input_size(size, aspect_ratio)
+    pixels = max(a.image.shape[0] * a.image.shape[1], b.image.shape[0] * b.image.shape[1])
+    budget = share * matcher.conf["max_keypoints"] * min(1.0, pixels / (full_w * full_h))
+    budget = max(MIN_CROP_KEYPOINTS, 64 * int(round(budget / 64)))
+    return None if budget >= matcher.conf["max_keypoints"] else budget
+
+
+def _run_budgeted(matcher, pairs: list, budgets: list, batch_size: int) -> list[Matches]:
+    """:func:`_run_matcher` per keypoint budget (pairs of one budget still batched), in order."""
+    out: list[Matches | None] = [None] * len(pairs)
+    for budget in dict.fromkeys(budgets):
+        idx = [i for i, b in enumerate(budgets) if b == budget]
+        pm = matcher if budget is None else matcher.variant(max_keypoints=budget)
+        for i, m in zip(idx, _run_matcher(pm, [pairs[i] for i in idx], batch_size)):
+            out[i] = m
+    return out
+
+
 def match_area_pairs_detailed(matcher, image0: np.ndarray, image1: np.ndarray, area_pairs: Any,
                               size: int | None = None,
                               conf: Mapping[str, Any] | None = None) -> list[AreaPairMatches]:
@@ -79,7 +114,10 @@ def match_area_pairs_detailed(matcher, image0: np.ndarray, image1: np.ndarray, a
                   fit=conf["fit"], max_zoom=conf["max_zoom"])
         crops.append((crop_area(image0, c0, **kw), crop_area(image1, c1, **kw)))
     todo = [c for c in crops if c is not None]
-    raw = iter(_run_matcher(matcher, [(a.image, b.image) for a, b in todo], conf["batch_size"]))
+    budgets = [crop_budget(matcher, a, b, conf["size"], conf["aspect_ratio"], conf["crop_keypoints"])
+               for a, b in todo]
+    raw = iter(_run_budgeted(matcher, [(a.image, b.image) for a, b in todo], budgets,
+                             conf["batch_size"]))
     out = []
     for (b0, b1), pair in zip(parsed, crops):
         if pair is None:

@@ -97,6 +97,9 @@ class PointMatcher:
     min_side: ClassVar[int] = 1
     #: bump when ``extract``'s output changes, so cached features of older code are not reused
     features_version: ClassVar[str] = "1"
+    #: whether the pair step's cost grows with the square of ``max_keypoints`` (LightGlue's
+    #: attention): the fusion then gives area crops a smaller budget (``crop_keypoints``)
+    quadratic_in_keypoints: ClassVar[bool] = False
 
     def __init__(self, conf: Mapping[str, Any] | None = None, device: str | torch.device = "auto",
                  cache=None):
@@ -104,6 +107,7 @@ class PointMatcher:
         self.device = resolve_device(device)
         self.cache = cache if cache is not None else NullCache()
         self.feature_stats = {"extractions": 0, "hits": 0}
+        self._variants: dict[tuple, "PointMatcher"] = {}
 
     @property
     def per_image_features(self) -> bool:
@@ -148,6 +152,16 @@ class PointMatcher:
         before = self.feature_stats["hits"]
         self.features(image)
         return {"features": self.feature_stats["hits"] > before}
+
+    def variant(self, **changes) -> "PointMatcher":
+        """This matcher with some settings changed (e.g. ``max_keypoints``): same device and
+        cache (the cache keys carry the conf), the models shared; made once per change."""
+        key = tuple(sorted(changes.items()))
+        if not key:
+            return self
+        if key not in self._variants:
+            self._variants[key] = type(self)({**dict(self.conf), **changes}, self.device, self.cache)
+        return self._variants[key]
 
     def extract(self, image: np.ndarray) -> dict:
         """Keypoints (``keypoints``: N x 2 float32 pixels) and descriptors of one image."""

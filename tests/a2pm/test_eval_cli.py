@@ -215,6 +215,23 @@ def test_bench_match_mesa_reports_mesa_against_dmesa_the_pruning_and_the_cold_pa
     assert out["similarity_evaluations"] < out["similarity_evaluations_unpruned"]
     assert out["similarity_pruned"] > 0 and out["mesa_areas_per_pair"] >= 1
     assert json.loads(json.dumps(out))["n_pairs"] == 1
+    # XFeat's pair step is not quadratic in keypoints: no crop budget, no second A2PM timing
+    assert out["crop_keypoints"] == 0.25 and "whole_budget_seconds_per_pair" not in out
+
+
+@pytest.mark.parametrize("bad", ["0", "1.5", "half"])
+def test_bench_match_refuses_a_crop_keypoint_share_outside_0_1(bad, capsys):
+    from a2pm.cli import main
+    with pytest.raises(SystemExit) as e:
+        main(["bench", "match", "--data", "nowhere", "--crop-keypoints", bad])
+    assert e.value.code == 2 and "--crop-keypoints" in capsys.readouterr().err
+
+
+def test_bench_match_without_crop_keypoints_takes_the_fusion_default(tmp_path, capsys):
+    from a2pm.cli import main
+    code = main(["bench", "match", "--data", str(tmp_path / "missing")])  # fails on --data only
+    err = capsys.readouterr().err
+    assert code != 0 and "--crop-keypoints" not in err and "missing" in err
 
 
 def test_eval_with_the_poselib_estimator_end_to_end(data_dir, tmp_path):

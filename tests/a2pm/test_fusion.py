@@ -575,3 +575,62 @@ def test_crops_are_magnified_at_most_max_zoom():
     big = crop_area(img, (0, 0, 600, 450), size=640, max_zoom=2.0)       # no magnification: 640
     assert big.image.shape == (640, 640)
     np.testing.assert_allclose(c.to_full(c.to_crop(np.array([[310.0, 215.0]]))), [[310.0, 215.0]])
+
+
+# ---------------------------------------------------------------- the crops' keypoint budget
+
+def _crop_pair(side, size=480):
+    img = np.zeros((480, 640), np.uint8)
+    box = (300 - side / 2.4, 240 - side / 2.4, 300 + side / 2.4, 240 + side / 2.4)  # window: side
+    c = crop_area(img, box, size=size, max_zoom=2.0)
+    return c, c
+
+
+def test_crop_budget_is_a_share_of_the_matcher_budget_scaled_by_crop_pixels():
+    from a2pm.fusion.matching import MIN_CROP_KEYPOINTS, crop_budget
+    lg = get_matcher("xfeat_lighterglue")                   # max_keypoints 4096, quadratic
+    full = _crop_pair(400)                                  # 400 px window -> 480 x 480 crop
+    assert full[0].image.shape == (480, 480)
+    assert crop_budget(lg, *full, 480, 1.0, 0.5) == 2048
+    assert crop_budget(lg, *full, 480, 1.0, 0.25) == 1024
+    half = _crop_pair(170)                                  # 170 px window -> 340 x 340 (zoom 2)
+    assert half[0].image.shape == (340, 340)
+    assert crop_budget(lg, *half, 480, 1.0, 0.5) == 64 * round(2048 * 340 ** 2 / 480 ** 2 / 64)
+    assert crop_budget(lg, *_crop_pair(40), 480, 1.0, 0.5) == MIN_CROP_KEYPOINTS  # 80 px crop
+    assert crop_budget(lg, *full, 480, 1.0, None) is None   # the whole budget (SPEC 6)
+    assert crop_budget(lg, *full, 480, 1.0, 1.0) is None    # no smaller than the matcher's own
+    for name in ("xfeat_star", "xfeat", "sift"):            # not quadratic in keypoints: as they are
+        assert crop_budget(get_matcher(name), *full, 480, 1.0, 0.5) is None
+    for bad in (0, 1.5, "half", True, -0.5):
+        with pytest.raises(ConfigError) as e:
+            AreaFusion({"crop_keypoints": bad})
+        assert e.value.field == "crop_keypoints" and "crop_keypoints" in str(e.value)
+
+
+def test_variant_changes_one_setting_and_shares_cache_and_device():
+    from a2pm.cache import Cache
+    cache = Cache()
+    lg = get_matcher("xfeat_lighterglue", cache=cache)
+    v = lg.variant(max_keypoints=512)
+    assert v.conf["max_keypoints"] == 512 and lg.conf["max_keypoints"] == 4096
+    assert v.cache is cache and v.device == lg.device and type(v) is type(lg)
+    assert lg.variant(max_keypoints=512) is v and lg.variant() is lg
+    assert {k: x for k, x in v.conf.items() if k != "max_keypoints"} == \
+        {k: x for k, x in lg.conf.items() if k != "max_keypoints"}
+
+
+def test_area_crops_are_matched_within_their_keypoint_budget(kitti):
+    """A real LighterGlue on KITTI areas: at share 0.25 each crop is extracted with a
+    quarter of the 4096 keypoints, so fewer raw matches than with the whole budget, and
+    the matches still follow the true epipolar geometry."""
+    img0, img1, F = kitti
+    lg = get_matcher("xfeat_lighterglue")
+    whole = match_area_pairs_detailed(lg, img0, img1, KITTI_PAIRS[:1], conf={"crop_keypoints": None})
+    cut = match_area_pairs_detailed(lg, img0, img1, KITTI_PAIRS[:1], conf={"crop_keypoints": 0.25})
+    variant = lg.variant(max_keypoints=1024)
+    assert variant.feature_stats["extractions"] == 2 and lg.feature_stats["extractions"] == 2
+    assert len(variant.extract(cut[0].crop0.image)["keypoints"]) == 1024
+    assert 50 <= cut[0].n_raw <= 1024 and cut[0].n_raw < whole[0].n_raw
+    m = cut[0].matches
+    err = sampson_distance(F, m.points0, m.points1)
+    assert len(m) >= 50 and np.median(err) < 2.0

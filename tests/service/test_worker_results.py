@@ -26,3 +26,11 @@ def test_match_result_of_a_worker(tmp_path):
     out = _run_match(pipeline, {"image0": a, "image1": b, "options": {**opts, "K0": K, "K1": K}})
     assert out["pose"]["model"] == "essential" and out["pose"]["R"].shape == (3, 3)
     assert out["versions"]["a2pm"] and out["settings"]["matcher"] == "sift"
+
+
+def test_fusion_options_reach_the_pipeline_as_its_fusion_conf():
+    from service.schemas import MatchOptions
+    defaults = {"area": "dmesa", "matcher": "xfeat_lighterglue", "size": 640}
+    got = MatchOptions(crop_keypoints=0.5, max_areas=3).for_worker(defaults)
+    assert got["fusion_conf"] == {"crop_keypoints": 0.5, "max_areas": 3}
+    assert MatchOptions().for_worker(defaults)["fusion_conf"] is None  # the fusion's defaults
