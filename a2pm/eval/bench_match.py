@@ -18,12 +18,16 @@ sparse matchers' features are computed, as for a localization query; the models 
 loaded (a running service).  Plain matching is timed the same way
 (``cold_plain_seconds_per_pair``, the sparse matchers' features computed), and
 ``cold_stages`` splits the A2PM call.  The warm keys are unchanged.
+
+For a LightGlue matcher (``quadratic_in_keypoints``) whose area crops get a share of its
+keypoints (the fusion's ``crop_keypoints``), A2PM is also timed with the crops' whole
+budget in the same loop (``whole_budget_seconds_per_pair``, ``whole_budget_ratio``), so the
+saving of the budget is a ratio in one run.
 """
 
 from __future__ import annotations
 
 import argparse
-
 import tempfile
 import time
 from collections import defaultdict
@@ -67,13 +71,15 @@ def bench_match(data: str, matcher: str = "xfeat_star", area: str = "dmesa", siz
         return pipeline.match(a, b, area=area, matcher=matcher, size=size, fusion_conf=fusion_conf,
                               area_conf=area_conf)
 
+    def a2pm_whole_budget(a, b):
+        return pipeline.match(a, b, area=area, matcher=matcher, size=size, area_conf=area_conf,
+                              fusion_conf={**fusion_conf, "crop_keypoints": None})
+
     for a, b in images:  # warm: models, caches
         match_whole(pm, a, b, size)
         a2pm(a, b)
-    if whole_too:
-        for a, b in images:
-            pipeline.match(a, b, area=area, matcher=matcher, size=size, area_conf=area_conf,
-                           fusion_conf={**fusion_conf, "crop_keypoints": None})
+        if whole_too:
+            a2pm_whole_budget(a, b)
     bare, plain, full, area_s, n_areas, whole = [], [], [], [], [], []
     stages: dict[str, list[float]] = defaultdict(list)
     for _ in range(repeats):
@@ -93,8 +99,7 @@ def bench_match(data: str, matcher: str = "xfeat_star", area: str = "dmesa", siz
             area_s.append(r.timings.get("area_matching", 0.0))
             if whole_too:
                 t0 = time.perf_counter()
-                pipeline.match(a, b, area=area, matcher=matcher, size=size, area_conf=area_conf,
-                               fusion_conf={**fusion_conf, "crop_keypoints": None})
+                a2pm_whole_budget(a, b)
                 whole.append(time.perf_counter() - t0)
     p, f = float(np.mean(plain)), float(np.mean(full))
     if whole_too:
@@ -230,6 +235,7 @@ def _share_or_none(text: str):
 
 def register(commands, bench) -> None:
     from .cli import positive_int
+    from ..fusion._conf import default_conf as fusion_defaults
     from ..area_matchers.mesa import SIMILARITIES
     from .runner import AREA_METHODS
     p = bench.add_parser("match", help="time plain matching against the A2PM pipeline (warm)")
@@ -242,7 +248,7 @@ def register(commands, bench) -> None:
     p.add_argument("--crop-keypoints", type=_share_or_none, default=argparse.SUPPRESS,
                    metavar="SHARE",
                    help="the crops' share of a LightGlue matcher's keypoints, or 'none' for the "
-                        "whole budget (default: the fusion's, 0.25)")
+                        f"whole budget (default: the fusion's, {fusion_defaults['crop_keypoints']})")
     p.add_argument("--max-areas", type=positive_int, default=None,
                    help="area pairs point-matched per image pair (default: the fusion's, 2)")
     p.add_argument("--mesa-similarity", choices=SIMILARITIES, default=None,

@@ -197,11 +197,11 @@ def test_results_page_with_saved_runs_and_the_comparison(data_dir, tmp_path, cap
     assert "--saved-only needs --runs-dir" in capsys.readouterr().err
 
 
-def test_bench_match_mesa_reports_mesa_against_dmesa_the_pruning_and_the_cold_pair(data_dir,
-                                                                                 tmp_path):
+def test_bench_match_mesa_reports_mesa_against_dmesa_pruning_cold_pair_and_budget(data_dir,
+                                                                                tmp_path):
     from a2pm.eval.bench_match import bench_match
     sub = subset(data_dir, "rgbd", ["rgbd_4_5"], tmp_path / "rgbd")
-    out = bench_match(str(sub), matcher="xfeat", area="mesa", size=320, cold=True)
+    out = bench_match(str(sub), matcher="xfeat_lighterglue", area="mesa", size=320, cold=True)
     # a never-seen pair pays both segmentations (cached in the warm runs)
     assert out["cold_seconds_per_pair"] > out["a2pm_seconds_per_pair"]
     assert out["cold_stages"]["segmentation"] > 10 * out["stages"]["segmentation"]
@@ -215,8 +215,10 @@ def test_bench_match_mesa_reports_mesa_against_dmesa_the_pruning_and_the_cold_pa
     assert out["similarity_evaluations"] < out["similarity_evaluations_unpruned"]
     assert out["similarity_pruned"] > 0 and out["mesa_areas_per_pair"] >= 1
     assert json.loads(json.dumps(out))["n_pairs"] == 1
-    # XFeat's pair step is not quadratic in keypoints: no crop budget, no second A2PM timing
-    assert out["crop_keypoints"] == 0.25 and "whole_budget_seconds_per_pair" not in out
+    # LighterGlue's crops get a quarter of its keypoints; the whole budget is timed beside it
+    assert out["crop_keypoints"] == 0.25 and out["whole_budget_seconds_per_pair"] > 0
+    assert out["whole_budget_ratio"] == pytest.approx(out["whole_budget_seconds_per_pair"]
+                                                      / out["plain_seconds_per_pair"])
 
 
 @pytest.mark.parametrize("bad", ["0", "1.5", "half"])
