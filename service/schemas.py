@@ -60,10 +60,10 @@ class MatchOptions(BaseModel):
                                   description="area pairs point-matched (fusion; default 2, SPEC 6)")
     max_keypoints: int | None = Field(None, ge=16, le=32768,
                                       description="keypoints per image of the point matcher")
-    crop_keypoints: float | None = Field(
-        None, gt=0, le=1, description="LightGlue matchers: the share of max_keypoints an area crop "
-        "gets at the full crop size, fewer for a smaller crop (fusion; default 0.25; 1: the whole "
-        "budget at the full size)")
+    crop_keypoints: int | None = Field(
+        None, ge=64, le=32768, description="LightGlue matchers: the keypoints of an area crop at "
+        "the full crop size, fewer for a smaller crop (fusion; default 1024; at most "
+        "max_keypoints)")
     consistency: Literal["global", "consensus", "median", "mean"] | None = Field(
         None, description="GAM consistency of an area pair (see a2pm/fusion/_conf.py)")
     mesa_max_energy: float | None = Field(

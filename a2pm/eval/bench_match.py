@@ -19,8 +19,8 @@ loaded (a running service).  Plain matching is timed the same way
 (``cold_plain_seconds_per_pair``, the sparse matchers' features computed), and
 ``cold_stages`` splits the A2PM call.  The warm keys are unchanged.
 
-For a LightGlue matcher (``quadratic_in_keypoints``) whose area crops get a share of its
-keypoints (the fusion's ``crop_keypoints``), A2PM is also timed with the crops' whole
+For a LightGlue matcher (``quadratic_in_keypoints``) whose area crops get fewer keypoints
+than its ``max_keypoints`` (the fusion's ``crop_keypoints``), A2PM is also timed with the crops' whole
 budget in the same loop (``whole_budget_seconds_per_pair``, ``whole_budget_ratio``), so the
 saving of the budget is a ratio in one run.
 """
@@ -47,9 +47,9 @@ def bench_match(data: str, matcher: str = "xfeat_star", area: str = "dmesa", siz
                 limit: int | None = None, device="auto", repeats: int = 1,
                 max_areas: int | None = None, mesa_similarity: str | None = None,
                 cold: bool = False, crop_keypoints="default") -> dict:
-    """Plain against A2PM, warm, in one process.  ``crop_keypoints``: the fusion's share
-    (``"default"``: its default; None: the whole budget); for a LightGlue matcher cut to a
-    share, A2PM with the whole crop budget is timed too (``whole_budget_*``)."""
+    """Plain against A2PM, warm, in one process.  ``crop_keypoints``: the fusion's crop
+    keypoints (``"default"``: its default; None: the whole budget); for a LightGlue matcher
+    whose crops get fewer, A2PM with the whole crop budget is timed too (``whole_budget_*``)."""
     from ..fusion import default_conf as fusion_defaults
     from ..pipeline import Pipeline, match_whole
 
@@ -62,8 +62,9 @@ def bench_match(data: str, matcher: str = "xfeat_star", area: str = "dmesa", siz
     fusion_conf = {} if max_areas is None else {"max_areas": max_areas}
     if crop_keypoints != "default":
         fusion_conf["crop_keypoints"] = crop_keypoints
-    share = fusion_conf.get("crop_keypoints", fusion_defaults["crop_keypoints"])
-    whole_too = share is not None and pm.quadratic_in_keypoints
+    crop_kp = fusion_conf.get("crop_keypoints", fusion_defaults["crop_keypoints"])
+    whole_too = (crop_kp is not None and pm.quadratic_in_keypoints
+                 and crop_kp < pm.conf["max_keypoints"])
     mesa_conf = {} if mesa_similarity is None else {"similarity": mesa_similarity}
     area_conf = mesa_conf if area == "mesa" else None
 
@@ -121,7 +122,7 @@ def bench_match(data: str, matcher: str = "xfeat_star", area: str = "dmesa", siz
             "area_pairs_found_per_pair": float(np.mean([n for n, _ in n_areas])),
             "area_pairs_matched_per_pair": float(np.mean([k for _, k in n_areas])),
             "max_areas": fusion_conf.get("max_areas", fusion_defaults["max_areas"]),
-            "crop_keypoints": share, "cache": stats, **extra_whole, **extra}
+            "crop_keypoints": crop_kp, "cache": stats, **extra_whole, **extra}
 
 
 def _cold(pipeline, images, repeats: int, matcher: str, size: int, a2pm) -> dict:
@@ -221,16 +222,13 @@ def cmd_bench_match(args) -> int:
     return 0
 
 
-def _share_or_none(text: str):
+def _count_or_none(text: str):
     if text.lower() == "none":
         return None
-    try:
-        value = float(text)
-    except ValueError:
-        value = float("nan")
-    if not 0.0 < value <= 1.0:
-        raise argparse.ArgumentTypeError(f"must be a share in (0, 1] or 'none', got {text!r}")
-    return value
+    if not text.isdigit() or int(text) < 1:
+        raise argparse.ArgumentTypeError(f"must be a whole number of keypoints >= 1 or 'none', "
+                                         f"got {text!r}")
+    return int(text)
 
 
 def register(commands, bench) -> None:
@@ -245,10 +243,10 @@ def register(commands, bench) -> None:
     p.add_argument("--size", type=positive_int, default=640)
     p.add_argument("--limit", type=positive_int, default=None, help="first N pairs only")
     p.add_argument("--device", default="auto")
-    p.add_argument("--crop-keypoints", type=_share_or_none, default=argparse.SUPPRESS,
-                   metavar="SHARE",
-                   help="the crops' share of a LightGlue matcher's keypoints, or 'none' for the "
-                        f"whole budget (default: the fusion's, {fusion_defaults['crop_keypoints']})")
+    p.add_argument("--crop-keypoints", type=_count_or_none, default=argparse.SUPPRESS,
+                   metavar="N",
+                   help="keypoints of a full-size area crop of a LightGlue matcher, or 'none' for "
+                        f"its whole budget (default: the fusion's, {fusion_defaults['crop_keypoints']})")
     p.add_argument("--max-areas", type=positive_int, default=None,
                    help="area pairs point-matched per image pair (default: the fusion's, 2)")
     p.add_argument("--mesa-similarity", choices=SIMILARITIES, default=None,

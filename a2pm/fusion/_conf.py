@@ -23,15 +23,16 @@ default_conf: Mapping[str, Any] = {
                             # blown up 3-5x to 640 gave the same AUC (AUC@10 63.1 full run vs
                             # 64.1 with the cap, same pairs) at a third of the crop matching time
                             # (issue 11's note)
-    "crop_keypoints": 0.25,  # choice (issue 13): for a matcher whose pair step is quadratic in
+    "crop_keypoints": 1024,  # choice (issue 13): for a matcher whose pair step is quadratic in
                             # keypoints (LightGlue's attention: quadratic_in_keypoints), a crop at
-                            # the full PM size gets this share of its max_keypoints (XFeat+
-                            # LighterGlue: 1024 of 4096), a smaller crop (max_zoom) fewer in
-                            # proportion to its pixels (None: the whole budget, SPEC 6).  DMESA +
-                            # xfeat_lighterglue@640, AUC@10 whole / 0.5 / 0.25: rgbd 84.72 / 84.42
-                            # / 84.20 with the crops' point matching 8.74 / 4.57 / 2.71 s a pair;
-                            # indoor 64.45 / 63.73 / 64.51 (its crops are small: 1.68 / 1.78 /
-                            # 1.35 s); issue 13's note
+                            # the full PM size gets at most this many keypoints, a smaller crop
+                            # (max_zoom) fewer in proportion to its pixels, at least 256 (None: the
+                            # matcher's whole max_keypoints, SPEC 6).  DMESA@640, AUC@10 with the
+                            # crops at 4096 / 2048 / 1024 keypoints, xfeat_lighterglue: rgbd 84.72
+                            # / 84.42 / 84.20 with the crops' point matching 8.74 / 4.57 / 2.71 s
+                            # a pair, indoor 64.45 / 63.73 / 64.51 (small crops: 1.68 / 1.78 /
+                            # 1.35 s); aliked_lightglue at 2048 / 1024 / 512: rgbd 88.61 / 88.66 /
+                            # 88.27 at 20.77 / 7.52 / 5.32 s (issue 13's note)
     "inside": "area",       # choice: keep matches inside the ORIGINAL area boxes ("area"; the
                             # reference code's reject_out_area_flag) or inside the crop windows ("crop")
     "max_areas": 2,         # choice: point-match at most this many area pairs (None: all); each crop
@@ -125,12 +126,11 @@ def make_conf(overrides: Mapping[str, Any] | None = None) -> Mapping[str, Any]:
                                              and conf["max_zoom"] > 0):
         raise ConfigError(f"'max_zoom' must be a positive number or None, got {conf['max_zoom']!r}",
                           field="max_zoom")
-    if conf["crop_keypoints"] is not None and not (
-            isinstance(conf["crop_keypoints"], (int, float))
-            and not isinstance(conf["crop_keypoints"], bool) and 0.0 < conf["crop_keypoints"] <= 1.0):
-        raise ConfigError(f"'crop_keypoints' must be a share in (0, 1] of the matcher's "
-                          f"max_keypoints or None, got {conf['crop_keypoints']!r}",
-                          field="crop_keypoints")
+    if conf["crop_keypoints"] is not None and (isinstance(conf["crop_keypoints"], bool)
+                                               or not isinstance(conf["crop_keypoints"], int)
+                                               or conf["crop_keypoints"] < 1):
+        raise ConfigError(f"'crop_keypoints' must be a whole number of keypoints >= 1 or None, "
+                          f"got {conf['crop_keypoints']!r}", field="crop_keypoints")
     if not 0.0 < conf["select_overlap"] <= 1.0:
         raise ConfigError(f"'select_overlap' must lie in (0, 1], got {conf['select_overlap']!r}",
                           field="select_overlap")

@@ -61,19 +61,20 @@ MIN_CROP_KEYPOINTS = 256
 
 
 def crop_budget(matcher, a: Crop, b: Crop, size: int, aspect_ratio: float,
-                share: float | None) -> int | None:
+                keypoints: int | None) -> int | None:
     """The ``max_keypoints`` of a crop pair (None: the matcher's own).
 
-    Only for a matcher whose pair step is quadratic in keypoints: ``share`` of its budget
-    at the full PM input (``pm_input_size(size, aspect_ratio)`` pixels), in proportion to
-    the larger crop's pixels below it, at least :data:`MIN_CROP_KEYPOINTS`, rounded to 64.
+    Only for a matcher whose pair step is quadratic in keypoints: ``keypoints`` at the full
+    PM input (``pm_input_size(size, aspect_ratio)`` pixels), in proportion to the larger
+    crop's pixels below it, at least :data:`MIN_CROP_KEYPOINTS`, rounded to 64, and never
+    more than the matcher's own ``max_keypoints``.
     """
-    if share is None or not getattr(matcher, "quadratic_in_keypoints", False) \
+    if keypoints is None or not getattr(matcher, "quadratic_in_keypoints", False) \
             or "max_keypoints" not in matcher.conf:
         return None
     full_w, full_h = pm_input_size(size, aspect_ratio)
     pixels = max(a.image.shape[0] * a.image.shape[1], b.image.shape[0] * b.image.shape[1])
-    budget = share * matcher.conf["max_keypoints"] * min(1.0, pixels / (full_w * full_h))
+    budget = keypoints * min(1.0, pixels / (full_w * full_h))
     budget = max(MIN_CROP_KEYPOINTS, 64 * int(round(budget / 64)))
     return None if budget >= matcher.conf["max_keypoints"] else budget
 

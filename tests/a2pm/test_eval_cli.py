@@ -215,14 +215,14 @@ def test_bench_match_mesa_reports_mesa_against_dmesa_pruning_cold_pair_and_budge
     assert out["similarity_evaluations"] < out["similarity_evaluations_unpruned"]
     assert out["similarity_pruned"] > 0 and out["mesa_areas_per_pair"] >= 1
     assert json.loads(json.dumps(out))["n_pairs"] == 1
-    # LighterGlue's crops get a quarter of its keypoints; the whole budget is timed beside it
-    assert out["crop_keypoints"] == 0.25 and out["whole_budget_seconds_per_pair"] > 0
+    # LighterGlue's crops get 1024 of its 4096 keypoints; the whole budget is timed beside it
+    assert out["crop_keypoints"] == 1024 and out["whole_budget_seconds_per_pair"] > 0
     assert out["whole_budget_ratio"] == pytest.approx(out["whole_budget_seconds_per_pair"]
                                                       / out["plain_seconds_per_pair"])
 
 
-@pytest.mark.parametrize("bad", ["0", "1.5", "half"])
-def test_bench_match_refuses_a_crop_keypoint_share_outside_0_1(bad, capsys):
+@pytest.mark.parametrize("bad", ["0", "1.5", "half", "-3"])
+def test_bench_match_refuses_crop_keypoints_that_are_not_a_count(bad, capsys):
     from a2pm.cli import main
     with pytest.raises(SystemExit) as e:
         main(["bench", "match", "--data", "nowhere", "--crop-keypoints", bad])

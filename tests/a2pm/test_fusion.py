@@ -586,22 +586,24 @@ def _crop_pair(side, size=480):
     return c, c
 
 
-def test_crop_budget_is_a_share_of_the_matcher_budget_scaled_by_crop_pixels():
+def test_crop_budget_is_scaled_by_crop_pixels_for_quadratic_matchers():
     from a2pm.fusion.matching import MIN_CROP_KEYPOINTS, crop_budget
     lg = get_matcher("xfeat_lighterglue")                   # max_keypoints 4096, quadratic
     full = _crop_pair(400)                                  # 400 px window -> 480 x 480 crop
     assert full[0].image.shape == (480, 480)
-    assert crop_budget(lg, *full, 480, 1.0, 0.5) == 2048
-    assert crop_budget(lg, *full, 480, 1.0, 0.25) == 1024
+    assert crop_budget(lg, *full, 480, 1.0, 1024) == 1024
+    assert crop_budget(lg, *full, 480, 1.0, 2000) == 1984   # rounded to 64
     half = _crop_pair(170)                                  # 170 px window -> 340 x 340 (zoom 2)
     assert half[0].image.shape == (340, 340)
-    assert crop_budget(lg, *half, 480, 1.0, 0.5) == 64 * round(2048 * 340 ** 2 / 480 ** 2 / 64)
-    assert crop_budget(lg, *_crop_pair(40), 480, 1.0, 0.5) == MIN_CROP_KEYPOINTS  # 80 px crop
+    assert crop_budget(lg, *half, 480, 1.0, 2048) == 64 * round(2048 * 340 ** 2 / 480 ** 2 / 64)
+    assert crop_budget(lg, *_crop_pair(40), 480, 1.0, 1024) == MIN_CROP_KEYPOINTS  # 80 px crop
     assert crop_budget(lg, *full, 480, 1.0, None) is None   # the whole budget (SPEC 6)
-    assert crop_budget(lg, *full, 480, 1.0, 1.0) is None    # no smaller than the matcher's own
+    assert crop_budget(lg, *full, 480, 1.0, 8192) is None   # never more than the matcher's own
+    aliked = get_matcher("aliked_lightglue")                # max_keypoints 2048
+    assert crop_budget(aliked, *full, 480, 1.0, 1024) == 1024
     for name in ("xfeat_star", "xfeat", "sift"):            # not quadratic in keypoints: as they are
-        assert crop_budget(get_matcher(name), *full, 480, 1.0, 0.5) is None
-    for bad in (0, 1.5, "half", True, -0.5):
+        assert crop_budget(get_matcher(name), *full, 480, 1.0, 1024) is None
+    for bad in (0, 0.5, "half", True, -5):
         with pytest.raises(ConfigError) as e:
             AreaFusion({"crop_keypoints": bad})
         assert e.value.field == "crop_keypoints" and "crop_keypoints" in str(e.value)
@@ -620,13 +622,13 @@ def test_variant_changes_one_setting_and_shares_cache_and_device():
 
 
 def test_area_crops_are_matched_within_their_keypoint_budget(kitti):
-    """A real LighterGlue on KITTI areas: at share 0.25 each crop is extracted with a
-    quarter of the 4096 keypoints, so fewer raw matches than with the whole budget, and
-    the matches still follow the true epipolar geometry."""
+    """A real LighterGlue on KITTI areas: with crop_keypoints 1024 each crop is extracted
+    with a quarter of the 4096 keypoints, so fewer raw matches than with the whole budget,
+    and the matches still follow the true epipolar geometry."""
     img0, img1, F = kitti
     lg = get_matcher("xfeat_lighterglue")
     whole = match_area_pairs_detailed(lg, img0, img1, KITTI_PAIRS[:1], conf={"crop_keypoints": None})
-    cut = match_area_pairs_detailed(lg, img0, img1, KITTI_PAIRS[:1], conf={"crop_keypoints": 0.25})
+    cut = match_area_pairs_detailed(lg, img0, img1, KITTI_PAIRS[:1], conf={"crop_keypoints": 1024})
     variant = lg.variant(max_keypoints=1024)
     assert variant.feature_stats["extractions"] == 2 and lg.feature_stats["extractions"] == 2
     assert len(variant.extract(cut[0].crop0.image)["keypoints"]) == 1024

@@ -118,8 +118,8 @@ def test_too_many_pixels_is_413_before_decoding(http, files):
     ({"area": "dmesa", "mesa_max_energy": 0.3}, "options.mesa_max_energy", "'mesa' only"),
     ({"area": "mesa", "mesa_max_energy": 1.5}, "options.mesa_max_energy", "1"),
     ({"estimator": "ransac"}, "options.estimator", "poselib"),
-    ({"crop_keypoints": 1.5}, "options.crop_keypoints", "1"),
-    ({"crop_keypoints": 0}, "options.crop_keypoints", "0"),
+    ({"crop_keypoints": 1.5}, "options.crop_keypoints", "integer"),
+    ({"crop_keypoints": 10}, "options.crop_keypoints", "64"),
     ({"estimator_threshold": 0}, "options.estimator_threshold", "0"),
 ])
 def test_bad_options_are_422_naming_field_and_allowed(http, files, options, field, needle):

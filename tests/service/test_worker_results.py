@@ -31,6 +31,6 @@ def test_match_result_of_a_worker(tmp_path):
 def test_fusion_options_reach_the_pipeline_as_its_fusion_conf():
     from service.schemas import MatchOptions
     defaults = {"area": "dmesa", "matcher": "xfeat_lighterglue", "size": 640}
-    got = MatchOptions(crop_keypoints=0.5, max_areas=3).for_worker(defaults)
-    assert got["fusion_conf"] == {"crop_keypoints": 0.5, "max_areas": 3}
+    got = MatchOptions(crop_keypoints=512, max_areas=3).for_worker(defaults)
+    assert got["fusion_conf"] == {"crop_keypoints": 512, "max_areas": 3}
     assert MatchOptions().for_worker(defaults)["fusion_conf"] is None  # the fusion's defaults
