@@ -211,6 +211,42 @@ def _dual_softmax_block(a: torch.Tensor, b: torch.Tensor, inv_t: float):
     return row_arg, row_val.square_().div_(rows), mutual
 
 
+def _dual_softmax_items_cpu(a: torch.Tensor, b: torch.Tensor, inv_t: float):
+    """:func:`_dual_softmax_block` on the CPU, one item at a time in one reused buffer.
+
+    The same arithmetic in the same order, so the same results bit for bit; faster
+    on a CPU because one item's matrix (576 x 4800 floats for a 192 px crop against
+    a 640x480 image: 11 MB) stays in the last-level cache and is never freshly
+    allocated (a batch of them is hundreds of MB: every pass then goes to memory and
+    every block page-faults), and because numpy's row argmax is about twice as fast
+    as torch's ``max(dim)`` on rows this long.
+    """
+    n, na, _ = a.shape
+    nb = b.shape[1]
+    a1 = torch.cat([a * inv_t, a.new_full((n, na, 1), -inv_t)], dim=2)
+    b1 = torch.cat([b, b.new_ones((*b.shape[:2], 1))], dim=2).transpose(1, 2).contiguous()
+    e = a.new_empty(na, nb)
+    en = e.numpy()
+    rows_ = np.arange(na)
+    best = np.empty((n, na), dtype=np.int64)
+    conf = np.empty((n, na), dtype=en.dtype)
+    mutual = np.empty((n, na), dtype=bool)
+    for i in range(n):
+        torch.mm(a1[i], b1[0 if len(b1) == 1 else i], out=e)
+        e.exp_()
+        rows = e.sum(dim=1).clamp_min_(1e-30)
+        cols = e.sum(dim=0).clamp_min_(1e-30)
+        e.mul_(cols.rsqrt_()[None, :])
+        arg = en.argmax(axis=1)
+        val = en[rows_, arg]
+        e.mul_(rows.rsqrt()[:, None])
+        col_max = e.amax(dim=0).numpy()
+        mutual[i] = en[rows_, arg] >= col_max[arg]
+        best[i] = arg
+        conf[i] = val * val / rows.numpy()
+    return torch.from_numpy(best), torch.from_numpy(conf), torch.from_numpy(mutual)
+
+
 def _first_per_column(best: torch.Tensor, mutual: torch.Tensor) -> torch.Tensor:
     """Keep, for each (item, column), only the first row claiming it (exact ties)."""
     n, na = best.shape
@@ -274,7 +310,9 @@ def mutual_dual_softmax(a: torch.Tensor, b: torch.Tensor, temperature: float,
     if n == 0 or na == 0 or nb == 0:
         return best, conf
     per_item = na * nb
-    if per_item <= max_elements:
+    if per_item <= max_elements and a.device.type == "cpu":
+        best, conf, mutual = _dual_softmax_items_cpu(a, b, inv_t)
+    elif per_item <= max_elements:
         items = max_elements // per_item
         for i0 in range(0, n, items):
             sl = slice(i0, i0 + items)

@@ -79,27 +79,6 @@ def sample_observations(points: np.ndarray, variances: np.ndarray, per_point: in
     return points[:, None, :] + std * z
 
 
-def _gather(t: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
-    """``t``: N x K (x D), ``idx``: N x R x L -> N x R x L (x D)."""
-    n, r, l = idx.shape
-    flat = idx.reshape(n, r * l)
-    if t.dim() == 2:
-        return torch.gather(t, 1, flat).reshape(n, r, l)
-    d = t.shape[2]
-    return torch.gather(t, 1, flat[..., None].expand(n, r * l, d)).reshape(n, r, l, d)
-
-
-def _scatter(values: torch.Tensor, idx: torch.Tensor, k: int) -> torch.Tensor:
-    """Sum ``values`` (N x R x L (x D)) into their components ``idx``: N x K (x D)."""
-    n, r, l = idx.shape
-    flat = idx.reshape(n, r * l)
-    if values.dim() == 3:
-        return values.new_zeros(n, k).scatter_add_(1, flat, values.reshape(n, r * l))
-    d = values.shape[3]
-    return values.new_zeros(n, k, d).scatter_add_(1, flat[..., None].expand(n, r * l, d),
-                                                  values.reshape(n, r * l, d))
-
-
 def em_diagonal(mix: Mixtures, samples: torch.Tensor, sample_mask: torch.Tensor, steps: int,
                 min_variance: float = 1.0, neighbours: int = 16,
                 max_elements: int = 2 ** 24) -> Mixtures:
@@ -118,64 +97,73 @@ def em_diagonal(mix: Mixtures, samples: torch.Tensor, sample_mask: torch.Tensor,
     matrix product (``S x 5`` by ``5 x L``) of well-conditioned terms.  Cost
     and memory O(R S L) per area instead of O(R S K).
 
+    Only the real reverse matches are computed: the rows of all areas are packed
+    into one list (the areas of an image have very different numbers of reverse
+    matches, so padding them to the largest doubled the work), and the M-step sums
+    each row's statistics into its own area's components.
+
     A component that receives no responsibility keeps its mean and variance and
     gets weight 0; variances are floored at ``min_variance``.  A mixture without
-    observations is returned unchanged.  Areas go in chunks of at most
-    ``max_elements`` numbers per ``R x S x L`` block.
+    observations is returned unchanged.  Rows go in chunks of at most
+    ``max_elements`` numbers per ``rows x S x L`` block.
     """
     n, r, s, _ = samples.shape
     k = mix.means.shape[1]
     if steps <= 0 or n == 0 or r == 0:
         return mix
     nb = max(1, min(neighbours, k))
-    chunk = max(1, max_elements // max(1, r * s * max(nb, 5)))
-    means, var, w = [], [], []
-    for i0 in range(0, n, chunk):
-        sl = slice(i0, i0 + chunk)
-        mu, v, pi = mix.means[sl], mix.variances[sl], mix.weights[sl]
-        xm = sample_mask[sl].to(torch.float64)
-        m = len(xm)
-        has_data = (xm.sum(1) > 0)[:, None]
-        pts = samples[sl].mean(2) * xm[..., None]  # N x R x 2: centres of each match's draws
-        local = samples[sl] - pts[:, :, None]
-        # [x^2, y^2, x, y, 1] of each draw relative to its match; zero rows for padding
-        feats = torch.cat([local * local, local, torch.ones_like(local[..., :1])], dim=3)
-        feats = (feats * xm[..., None, None]).reshape(m * r, s, 5).float()
-        d2 = torch.cdist(pts, mu).masked_fill_(~(pi > 0)[:, None, :], math.inf)
-        idx = d2.topk(nb, dim=2, largest=False).indices  # N x R x L
-        del d2
-        p = pts[:, :, None]
-        for _ in range(steps):
-            mu_g = _gather(mu, idx) - p  # relative to the match
-            v_g = _gather(v, idx)
-            pi_g = _gather(pi, idx)
+    has_data = sample_mask.any(1)[:, None]                       # N x 1
+    rows = torch.nonzero(sample_mask.reshape(-1)).reshape(-1)    # the real (area, match) rows
+    area = rows // r
+    draws = samples.reshape(n * r, s, 2)[rows]                   # M x S x 2
+    pts = draws.mean(1)                                          # M x 2: each match's centre
+    local = draws - pts[:, None]
+    # [x^2, y^2, x, y, 1] of each draw relative to its match
+    feats = torch.cat([local * local, local, torch.ones_like(local[..., :1])], dim=2).float()
+    # the nb live components of its own area nearest each match (flat indices into N*K)
+    d2 = ((pts[:, None, :] - mix.means[area]) ** 2).sum(2)
+    d2.masked_fill_(~(mix.weights[area] > 0), math.inf)
+    idx = d2.topk(nb, dim=1, largest=False).indices + (area * k)[:, None]  # M x L
+    del d2
+    chunk = max(1, max_elements // max(1, s * max(nb, 5)))
+    mu = mix.means.reshape(n * k, 2)
+    v = mix.variances.reshape(n * k, 2)
+    pi = mix.weights.reshape(n, k)
+    for _ in range(steps):
+        logw = torch.where(pi > 0, torch.log(pi.clamp_min(1e-300)), -1e4).reshape(-1)
+        nk = mu.new_zeros(n * k)
+        sx = mu.new_zeros(n * k, 2)
+        sxx = mu.new_zeros(n * k, 2)
+        for i0 in range(0, len(rows), chunk):
+            sl = slice(i0, i0 + chunk)
+            ix, p = idx[sl], pts[sl, None]
+            mu_g = mu[ix] - p  # relative to the match
+            v_g = v[ix]
             # Dead or padded components: a log-weight of -1e4 gives them no share.
-            logw_g = torch.where(pi_g > 0, torch.log(pi_g.clamp_min(1e-300)), -1e4)
             inv = 1.0 / v_g
-            const = logw_g - 0.5 * (mu_g * mu_g * inv + torch.log(2 * math.pi * v_g)).sum(3)
-            params = torch.cat([-0.5 * inv, mu_g * inv, const[..., None]], dim=3)
-            logits = torch.bmm(feats, params.reshape(m * r, nb, 5).float().transpose(1, 2))
+            const = logw[ix] - 0.5 * (mu_g * mu_g * inv + torch.log(2 * math.pi * v_g)).sum(2)
+            params = torch.cat([-0.5 * inv, mu_g * inv, const[..., None]], dim=2)
+            logits = torch.bmm(feats[sl], params.float().transpose(1, 2))
             resp = torch.softmax(logits, dim=2)
             del logits
             # Per (match, component): sums of x^2, y^2, x, y, 1 over the draws (local frame).
-            st = torch.bmm(resp.transpose(1, 2), feats).double().reshape(m, r, nb, 5)
+            st = torch.bmm(resp.transpose(1, 2), feats[sl]).double()
             del resp
             cnt, s1, s2 = st[..., 4], st[..., 2:4], st[..., 0:2]
-            nk = _scatter(cnt, idx, k)
-            sx = _scatter(s1 + cnt[..., None] * p, idx, k)
-            sxx = _scatter(s2 + 2 * p * s1 + cnt[..., None] * p * p, idx, k)
-            got = (nk > 1e-9) & has_data
-            denom = nk.clamp_min(1e-9)[..., None]
-            new_mu = sx / denom
-            new_v = (sxx / denom - new_mu * new_mu).clamp_min(min_variance)
-            mu = torch.where(got[..., None], new_mu, mu)
-            v = torch.where(got[..., None], new_v, v)
-            pi = torch.where(has_data, torch.where(got, nk, 0.0)
-                             / nk.sum(1, keepdim=True).clamp_min(1e-9), pi)
-        means.append(mu)
-        var.append(v)
-        w.append(pi)
-    return Mixtures(torch.cat(means), torch.cat(var), torch.cat(w))
+            flat = ix.reshape(-1)
+            nk.index_add_(0, flat, cnt.reshape(-1))
+            sx.index_add_(0, flat, (s1 + cnt[..., None] * p).reshape(-1, 2))
+            sxx.index_add_(0, flat, (s2 + 2 * p * s1 + cnt[..., None] * p * p).reshape(-1, 2))
+        got = ((nk > 1e-9).reshape(n, k) & has_data).reshape(-1)
+        denom = nk.clamp_min(1e-9)[:, None]
+        new_mu = sx / denom
+        new_v = (sxx / denom - new_mu * new_mu).clamp_min(min_variance)
+        mu = torch.where(got[:, None], new_mu, mu)
+        v = torch.where(got[:, None], new_v, v)
+        nk = nk.reshape(n, k)
+        pi = torch.where(has_data, torch.where(got.reshape(n, k), nk, 0.0)
+                         / nk.sum(1, keepdim=True).clamp_min(1e-9), pi)
+    return Mixtures(mu.reshape(n, k, 2), v.reshape(n, k, 2), pi)
 
 
 def density_grid(mix: Mixtures, frame_size: tuple[float, float], stride: float,

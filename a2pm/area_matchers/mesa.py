@@ -44,7 +44,7 @@ from ..errors import ConfigError
 from ..segmentation.boxes import box_iou
 from .amrf import SOLVERS, min_cut_labels, resolve_solver
 from .base import AreaMatch, AreaMatcher
-from .coarse import CoarseMatcher, gray_float, points_in_box
+from .coarse import CoarseMatcher, points_in_box
 from .energy import fuse_boxes, global_energy, relation_pairs, select_candidates
 from .similarity import SimilarityMatrix, crop_similarities, image_similarities
 
@@ -221,8 +221,8 @@ class MESA(AreaMatcher):
         c = self.conf
         t = time.perf_counter()
         if c["similarity"] == "crops":
-            crops0 = self.coarse.area_crop_features(image0, graph0.boxes(), gray_float(image0))
-            crops1 = self.coarse.area_crop_features(image1, graph1.boxes(), gray_float(image1))
+            crops0 = self.coarse.area_crop_features(image0, graph0.boxes())
+            crops1 = self.coarse.area_crop_features(image1, graph1.boxes())
             timings["features"] += time.perf_counter() - t
             return lambda pairs: crop_similarities(
                 crops0, crops1, pairs, c["temperature"], c["crop_min_confidence"],

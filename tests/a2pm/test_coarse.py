@@ -7,6 +7,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
+from a2pm.area_matchers import coarse as coarse_module
 from a2pm.area_matchers.coarse import (CoarseMatcher, mutual_dual_softmax, points_in_box,
                                        square_crops, working_size)
 from a2pm.cache import Cache
@@ -89,6 +90,21 @@ def test_mutual_dual_softmax_equals_the_brute_force_definition(max_elements, tem
     torch.testing.assert_close(conf, ref_conf, atol=2e-5, rtol=1e-3)
     planted = (best[0] == torch.arange(200)) & (conf[0] > 0)
     assert planted.float().mean() > 0.95  # the planted correspondences are found
+
+
+def test_the_cpu_path_equals_the_batched_path_bit_for_bit():
+    # On a CPU the items go one at a time (cache-sized, numpy's argmax); a GPU runs the
+    # batched block: the same arithmetic, so the same bits.
+    g = torch.Generator().manual_seed(1)
+    a = F.normalize(torch.randn(5, 144, 64, generator=g), dim=2)
+    b = F.normalize(torch.randn(1, 900, 64, generator=g), dim=2)
+    b[0, :144] = F.normalize(a[2] + 0.05 * torch.randn(144, 64, generator=g), dim=1)
+    for target in (b, b.expand(5, -1, -1).contiguous()):  # shared, and one per item
+        got = coarse_module._dual_softmax_items_cpu(a, target, 50.0)
+        ref = coarse_module._dual_softmax_block(a, target, 50.0)
+        for x, y in zip(got, ref):
+            assert torch.equal(x, y)
+    assert (got[2] & (got[0][2] == torch.arange(144))).float().mean() > 0.95
 
 
 def test_identical_descriptors_give_one_match_per_column_at_most():

@@ -114,6 +114,35 @@ def test_neighbour_restricted_em_equals_full_em_when_all_components_are_neighbou
     np.testing.assert_allclose(got.weights[0].numpy(), pi, atol=1e-5)
 
 
+def test_em_of_a_batch_of_uneven_areas_equals_each_area_alone():
+    # The areas of an image have very different numbers of reverse matches (none, a
+    # few, many): EM packs only the real ones into one list, and sums each back into its
+    # own area's mixture; in chunks or not, the result is each area's own EM.
+    rng = np.random.default_rng(7)
+    means = [rng.uniform(0, 200, (k, 2)) for k in (30, 12, 25, 40)]
+    confs = [rng.uniform(0.2, 0.9, len(m)) for m in means]
+    revs = [rng.uniform(0, 200, (k, 2)) for k in (60, 0, 5, 33)]
+    obs = [sample_observations(r, np.full(len(r), 16.0), 32, np.random.default_rng(i))
+           for i, r in enumerate(revs)]
+    samples, mask = (torch.from_numpy(x) for x in pack(obs, (32, 2)))
+    batch = Mixtures.from_points(means, [8.0 / c for c in confs])
+    together = em_diagonal(batch, samples, mask, steps=3)
+    chunked = em_diagonal(batch, samples, mask, steps=3, max_elements=32 * 16 * 7)
+    for i, (m, c) in enumerate(zip(means, confs)):
+        s_i, m_i = (torch.from_numpy(x) for x in pack([obs[i]], (32, 2)))
+        alone = em_diagonal(mixture(m, c), s_i, m_i, steps=3)
+        k = len(m)
+        for got in (together, chunked):
+            torch.testing.assert_close(got.means[i, :k], alone.means[0], rtol=1e-9, atol=1e-9)
+            torch.testing.assert_close(got.variances[i, :k], alone.variances[0], rtol=1e-9,
+                                       atol=1e-9)
+            torch.testing.assert_close(got.weights[i, :k], alone.weights[0], rtol=1e-9,
+                                       atol=1e-12)
+            assert not got.weights[i, k:].any()  # padding stays dead
+    assert torch.equal(together.means[1], batch.means[1])  # no observations: unchanged
+    assert not torch.equal(together.means[0], batch.means[0])
+
+
 def test_separable_density_equals_direct_evaluation():
     rng = np.random.default_rng(4)
     mix = Mixtures(torch.from_numpy(rng.uniform(0, 64, (2, 5, 2))),
