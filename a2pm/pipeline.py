@@ -88,9 +88,10 @@ class Pipeline:
     default_conf = {
         # choice (issue 11): the best measured combination over the dev pose sets at <= 3 s a
         # warm 640x480 pair on 2 CPU cores (docs/results.md, "Which combination is best"):
-        # ALIKED+LightGlue alone, AUC@10 mean 76.9 over indoor / kitti00 / rgbd against 73.7
-        # for DMESA + XFeat+LighterGlue; DMESA + ALIKED+LightGlue (+6 on temple) costs about
-        # 3x plain ALIKED's 1.7 s.  area="dmesa" / "mesa" on request.
+        # ALIKED+LightGlue alone, AUC@10 mean 76.9 over indoor / kitti00 / rgbd against 73.5
+        # for DMESA + XFeat+LighterGlue; DMESA + ALIKED+LightGlue (+7 on temple) costs 3.4-3.8 s,
+        # 1.4-1.5x plain ALIKED+LightGlue's 2.3-2.6 s (issue 13, rgbd / indoor).  area="dmesa" /
+        # "mesa" on request.
         "area": "none",
         "matcher": "aliked_lightglue",
         "segmenter": "mobilesam",  # SPEC 8: the only segmenter whose weights a package ships
