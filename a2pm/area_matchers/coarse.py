@@ -186,6 +186,14 @@ def square_crops(gray: np.ndarray, boxes: np.ndarray, size: int
     return crops, transforms
 
 
+def _shifted_factors(a: torch.Tensor, b: torch.Tensor, inv_t: float):
+    """``(a1, b1)`` with ``a1 @ b1^T = a b^T / T - 1/T``: the shift rides in the product,
+    ``[a / T, -1/T] . [b, 1]``."""
+    a1 = torch.cat([a * inv_t, a.new_full((*a.shape[:2], 1), -inv_t)], dim=2)
+    b1 = torch.cat([b, b.new_ones((*b.shape[:2], 1))], dim=2)
+    return a1, b1
+
+
 def _dual_softmax_block(a: torch.Tensor, b: torch.Tensor, inv_t: float):
     """Whole dual-softmax matrices of a batch at once, with one exponential.
 
@@ -196,9 +204,7 @@ def _dual_softmax_block(a: torch.Tensor, b: torch.Tensor, inv_t: float):
     in place.  Returns per row the best column, its probability and whether the
     row is that column's best too (ties included; see :func:`_first_per_column`).
     """
-    # The shift rides in the product: [a / T, -1/T] . [b, 1] = a.b / T - 1/T.
-    a1 = torch.cat([a * inv_t, a.new_full((*a.shape[:2], 1), -inv_t)], dim=2)
-    b1 = torch.cat([b, b.new_ones((*b.shape[:2], 1))], dim=2)
+    a1, b1 = _shifted_factors(a, b, inv_t)
     e = torch.matmul(a1, b1.transpose(1, 2)).exp_()
     rows = e.sum(dim=2).clamp_min_(1e-30)
     cols = e.sum(dim=1).clamp_min_(1e-30)
@@ -223,8 +229,8 @@ def _dual_softmax_items_cpu(a: torch.Tensor, b: torch.Tensor, inv_t: float):
     """
     n, na, _ = a.shape
     nb = b.shape[1]
-    a1 = torch.cat([a * inv_t, a.new_full((n, na, 1), -inv_t)], dim=2)
-    b1 = torch.cat([b, b.new_ones((*b.shape[:2], 1))], dim=2).transpose(1, 2).contiguous()
+    a1, b1 = _shifted_factors(a, b, inv_t)
+    b1 = b1.transpose(1, 2).contiguous()
     e = a.new_empty(na, nb)
     en = e.numpy()
     rows_ = np.arange(na)

@@ -59,7 +59,7 @@ from ..errors import ConfigError
 from ..point_matchers.base import Matches
 from ..segmentation.boxes import box_iou
 from .base import AreaMatch, AreaMatcher
-from .coarse import CoarseMatcher, DenseFeatures, points_in_box
+from .coarse import CoarseMatcher, DenseFeatures, gray_float, points_in_box
 from .gmm import Mixtures, density_grid, em_diagonal, largest_component_box, pack, \
     sample_observations
 
@@ -145,16 +145,20 @@ class DMESA(AreaMatcher):
         if len(sources0) == 0 and (len(sources1) == 0 or not self.conf["both_directions"]):
             return []
         t = time.perf_counter()
-        # no gray images made up front: with warm caches nothing needs them (17 ms a pair)
-        feats0 = self.coarse.image_features(image0)
-        feats1 = self.coarse.image_features(image1)
+        # gray images (17 ms a pair) only where the maps are computed for sure: without a
+        # cache both the dense maps and the crops need them; with one, they are mostly found
+        gray0 = gray1 = None
+        if not self.coarse.cache.enabled:
+            gray0, gray1 = gray_float(image0), gray_float(image1)
+        feats0 = self.coarse.image_features(image0, gray0)
+        feats1 = self.coarse.image_features(image1, gray1)
         timings["features"] = time.perf_counter() - t
         t = time.perf_counter()
         matches = self.coarse.match_images(feats0, feats1)
         timings["image_matching"] = time.perf_counter() - t
 
         out = [AreaMatch(bs, bt, score, "0to1") for bs, bt, score in
-               self._direction(image0, feats0, feats1, sources0, matches, 0, timings)]
+               self._direction(image0, gray0, feats0, feats1, sources0, matches, 0, timings)]
         if self.conf["both_directions"] and len(sources1):
             keep = np.ones(len(sources1), dtype=bool)
             if out:
@@ -162,7 +166,7 @@ class DMESA(AreaMatcher):
                 keep = iou.max(axis=1) < self.conf["iou_skip"]
             reverse = Matches(matches.points1, matches.points0, matches.confidence)
             out += [AreaMatch(bt, bs, score, "1to0") for bs, bt, score in
-                    self._direction(image1, feats1, feats0, sources1, reverse, 1, timings,
+                    self._direction(image1, gray1, feats1, feats0, sources1, reverse, 1, timings,
                                     keep)]
         return [self._grown(m, image0.shape, image1.shape) for m in out]
 
@@ -190,7 +194,7 @@ class DMESA(AreaMatcher):
             boxes.append(tuple(float(v) for v in scale_boxes(framed, 1 / sx, 1 / sy)[0]))
         return AreaMatch(boxes[0], boxes[1], m.score, m.direction)
 
-    def _direction(self, image: np.ndarray, fs: DenseFeatures,
+    def _direction(self, image: np.ndarray, gray: np.ndarray | None, fs: DenseFeatures,
                    ft: DenseFeatures, boxes: np.ndarray, matches: Matches, direction: int,
                    timings: dict[str, float], keep: np.ndarray | None = None
                    ) -> list[tuple[tuple, tuple, float]]:
@@ -205,7 +209,7 @@ class DMESA(AreaMatcher):
         t = time.perf_counter()
         if keep is not None and not keep.all() and not self.coarse.cache.enabled:
             boxes, keep = boxes[keep], None
-        crops = self.coarse.area_crop_features(image, boxes)
+        crops = self.coarse.area_crop_features(image, boxes, gray)
         if keep is not None and not keep.all():
             boxes, crops = boxes[keep], crops.subset(keep)
         timings["crops"] += time.perf_counter() - t
