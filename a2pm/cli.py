@@ -13,6 +13,7 @@ import logging
 import os
 import sys
 
+from . import allocator
 from .errors import A2PMError
 
 __all__ = ["main", "build_parser"]
@@ -47,6 +48,7 @@ def main(argv: list[str] | None = None) -> int:
     # process holds a core (measured: MobileSAM 20 s instead of 1.7 s per image); it must
     # be set before torch is imported, which building the parser does.
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+    allocator.tune()  # before any model: large tensors without a page fault each
     args = build_parser().parse_args(argv)
     import cv2  # OpenCV warns on stderr about every broken image; our errors say it in one line
     cv2.setLogLevel(2 if not args.verbose else 3)  # 2 = errors only, 3 = warnings

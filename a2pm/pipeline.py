@@ -20,6 +20,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
+from . import allocator
 from .area_graph import AreaGraph
 from .area_matchers import available_area_matchers, get_area_matcher
 from .cache import Cache, NullCache
@@ -103,6 +104,7 @@ class Pipeline:
                  cache: Cache | NullCache | None = None):
         self.conf = merge_conf(self.default_conf, conf, owner="pipeline")
         self.device = resolve_device(device)
+        allocator.tune()  # large tensors without a page fault each (a2pm.allocator)
         self.cache = cache if cache is not None else Cache.disabled()
         self._built: dict[tuple, Any] = {}
         self._parts_lock = threading.RLock()

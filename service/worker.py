@@ -90,6 +90,8 @@ def _run_prepare(pipeline, payload: dict) -> dict:
 def setup_threads(threads: int) -> None:
     """torch's and OpenCV's threads of this process (before the models are built)."""
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # before torch: see a2pm.cli.main
+    from a2pm import allocator
+    allocator.tune()
     import cv2
     cv2.setLogLevel(2)
     cv2.setNumThreads(threads)  # OpenCV's pool too (SIFT, resizes, MAGSAC): workers share the cores
