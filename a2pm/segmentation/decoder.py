@@ -49,6 +49,11 @@ class DecoderContext:
     input_side: float       # longer side of the encoder input, in its pixels
 
 
+# the prompt tokens are [IoU, mask 0..3, point, padding]; of the transformer's outputs
+# only IoU and masks 1..3 are read
+_READ_TOKENS = [0, 2, 3, 4]
+
+
 def _heads(x: torch.Tensor, n: int) -> torch.Tensor:
     """(..., T, C) -> (..., n, T, C/n)."""
     *lead, t, c = x.shape
@@ -110,10 +115,11 @@ class FastMaskDecoder:
             "s1": s1, "s2": s2,
         }
 
-    def _masks(self, keys: torch.Tensor, hyper: torch.Tensor, grid: tuple[int, int],
-               ) -> torch.Tensor:
+    def masks(self, keys: torch.Tensor, hyper: torch.Tensor, grid: tuple[int, int],
+              ) -> torch.Tensor:
         """Mask logits (B, 3, h*s, w*s) from image tokens (B, N, 256) and hypernetwork
-        outputs (B, 3, 32); s = 4, 2 or 1 cells per token for stride 4, 8, 16."""
+        outputs (B, 3, 32) of :meth:`decode_tokens` (any subset of its prompts);
+        s = 4, 2 or 1 cells per token for stride 4, 8, 16."""
         u = self._upscale
         B, N, _ = keys.shape
         s1, s2 = u["s1"], u["s2"]
@@ -222,6 +228,16 @@ class FastMaskDecoder:
                ) -> tuple[torch.Tensor, torch.Tensor]:
         """Mask logits ``(B, 3, H_m, W_m)`` and predicted IoU ``(B, 3)`` for point
         prompts ``(B, 2)`` given in pixels of the encoder input (x, y)."""
+        keys, hyper, iou = self.decode_tokens(ctx, points)
+        return self.masks(keys, hyper, ctx.grid), iou
+
+    @torch.inference_mode()
+    def decode_tokens(self, ctx: DecoderContext, points: torch.Tensor,
+                      ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The two-way transformer's outputs for point prompts ``(B, 2)``: image tokens
+        ``(B, N, 256)``, the three masks' hypernetwork outputs ``(B, 3, 32)`` and their
+        predicted IoU ``(B, 3)``.  :meth:`masks` turns the first two into mask logits;
+        the IoU needs no mask, so a caller can skip the prompts it would reject."""
         tr = self.tr
         blk0, blk1 = tr.layers
         tokens = self._tokens(ctx, points)                            # (B, 7, C)
@@ -229,9 +245,14 @@ class FastMaskDecoder:
         # block 0: skip_first_layer_pe, image side shared
         q = blk0.norm1(blk0.self_attn(q=tokens, k=tokens, v=tokens))
         a = blk0.cross_attn_token_to_image
-        qh = _heads(a.q_proj(q + tokens), a.num_heads) / math.sqrt(a.internal_dim // a.num_heads)
-        att = torch.softmax(torch.matmul(qh, ctx.k1.transpose(1, 2).unsqueeze(0)), dim=-1)
-        q = blk0.norm2(q + a.out_proj(_merge_heads(torch.matmul(att, ctx.v1.unsqueeze(0)))))
+        nh, T = a.num_heads, tokens.shape[1]
+        qh = _heads(a.q_proj(q + tokens), nh) / math.sqrt(a.internal_dim // nh)  # (B, nh, T, d)
+        # the image keys are the same for every prompt: one product a head, the prompts'
+        # queries stacked (B*T rows), not the keys repeated for each prompt
+        qh = qh.transpose(0, 1).reshape(nh, B * T, -1)
+        att = torch.softmax(torch.bmm(qh, ctx.k1.transpose(1, 2)), dim=-1)       # (nh, B*T, N)
+        o = torch.bmm(att, ctx.v1).view(nh, B, T, -1).transpose(0, 1)           # (B, nh, T, d)
+        q = blk0.norm2(q + a.out_proj(_merge_heads(o)))
         q = blk0.norm3(q + blk0.mlp(q))
         keys = blk0.norm4(self._image_to_token(blk0.cross_attn_image_to_token, ctx.q1, None,
                                                q + tokens, q, ctx.src.unsqueeze(0)))  # (B, N, C)
@@ -244,16 +265,16 @@ class FastMaskDecoder:
         q = blk1.norm3(q + blk1.mlp(q))
         keys = blk1.norm4(self._image_to_token(blk1.cross_attn_image_to_token, None, kpe,
                                                q + tokens, q, keys))
-        # final attention of the tokens to the image
+        # final attention of the tokens to the image, for the tokens read after it: the
+        # IoU token and mask tokens 1..3 (SAM's multimask outputs; each query attends alone)
+        q, tokens = q[:, _READ_TOKENS], tokens[:, _READ_TOKENS]
         kpe = keys + ctx.pe
         q = tr.norm_final_attn(q + self._token_to_image(tr.final_attn_token_to_image,
                                                         q + tokens, kpe, keys))
         iou = self.dec.iou_prediction_head(q[:, 0])[:, 1:]
-        # q[:, 1 + i] is mask token i; tokens 1..3 are SAM's multimask outputs
-        hyper = torch.stack([self.dec.output_hypernetworks_mlps[i](q[:, 1 + i])
+        hyper = torch.stack([self.dec.output_hypernetworks_mlps[i](q[:, i])
                              for i in (1, 2, 3)], dim=1)              # (B, 3, 32)
-        masks = self._masks(keys, hyper, ctx.grid)
-        return masks, iou
+        return keys, hyper, iou
 
     @staticmethod
     def points_tensor(points: np.ndarray, device: torch.device) -> torch.Tensor:

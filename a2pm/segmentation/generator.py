@@ -171,22 +171,29 @@ class AreaGenerator:
                       cell: tuple[float, float], coverage: torch.Tensor, out: _Collected) -> None:
         s = self.s
         pts = self.decoder.points_tensor(points, self.device)
-        logits, iou = self.decoder.decode(ctx, pts)
+        keys, hyper, iou = self.decoder.decode_tokens(ctx, pts)
         out.n_prompts += len(points)
+        # the IoU gate needs no mask: only prompts with a mask above it get their masks
+        passed = iou > s.pred_iou_thresh                          # (B, 3)
+        rows = passed.any(dim=1).nonzero().flatten()
+        if not len(rows):
+            return
+        if len(rows) < len(passed):
+            keys, hyper, iou, passed = keys[rows], hyper[rows], iou[rows], passed[rows]
         vh, vw = valid
-        logits = logits[:, :, :vh, :vw].flatten(0, 1)            # (B*3, vh, vw)
-        iou = iou.flatten()
-        keep = iou > s.pred_iou_thresh
+        logits = self.decoder.masks(keys, hyper, ctx.grid)[:, :, :vh, :vw]
+        keep = passed.flatten()
+        logits, scores = logits.flatten(0, 1)[keep], iou.flatten()[keep]  # (M, vh, vw)
         if s.stability_thresh > 0:
             flat = logits.flatten(1)
             inter = (flat > s.stability_offset).sum(1).float()
             union = (flat > -s.stability_offset).sum(1).float()
             stab = torch.where(union > 0, inter / union.clamp(min=1), torch.zeros_like(union))
-            keep &= stab >= s.stability_thresh
-        if not bool(keep.any()):
+            stable = stab >= s.stability_thresh
+            logits, scores = logits[stable], scores[stable]
+        if not len(scores):
             return
-        masks = logits[keep] > 0
-        scores = iou[keep]
+        masks = logits > 0
         if s.skip_covered:
             coverage += masks.sum(0, dtype=torch.int16)
         masks_np = masks.cpu().numpy()

@@ -19,7 +19,9 @@ from .models import file_digest, load_mobilesam, mobilesam_checkpoint
 from .generator import AreaGenerator
 from .point_grid import GRID_CONF, PointGridSegmenter
 
-__all__ = ["MobileSamSegmenter"]
+__all__ = ["MobileSamSegmenter", "RUNTIMES"]
+
+RUNTIMES = ("torch", "onnx", "onnx_encoder")
 
 
 class MobileSamSegmenter(PointGridSegmenter):
@@ -28,7 +30,9 @@ class MobileSamSegmenter(PointGridSegmenter):
         **GRID_CONF,
         "encoder_side": 1024,  # MobileSAM / SAM: the image resized to a longer side of 1024
         "pad_square": True,    # MobileSAM / SAM: zero-padded to a 1024x1024 square
-        "runtime": "torch",    # "torch" or "onnx" (CPU only: encoder and decoder by ONNX Runtime)
+        # "torch", "onnx" (CPU only: encoder and decoder transformer by ONNX Runtime) or
+        # "onnx_encoder" (CPU only: the encoder by ONNX Runtime, the decoder by torch)
+        "runtime": "torch",
     }
     presets: ClassVar[Mapping[str, Mapping[str, Any]]] = {
         # CPU, chosen from the table of `a2pm bench segment`: the 640x480 image encoded as it
@@ -37,9 +41,11 @@ class MobileSamSegmenter(PointGridSegmenter):
         "fast": {"encoder_side": 640, "pad_square": False, "mask_stride": 8,
                  "points_per_side": 16, "points_per_batch": 16,
                  "pred_iou_thresh": 0.8, "stability_thresh": 0.86,
-                 # bench (issue 13): ONNX Runtime, an image 4.87 s against torch's 5.27 s (2
-                 # threads), 7.55 against 9.76 s (1 thread), the same boxes
-                 "runtime": "onnx"},
+                 # bench (issue 13, a2pm.allocator's settings on, 8 dev images, the same
+                 # boxes): the encoder 0.28 s by ONNX Runtime against 0.34 s by torch (2
+                 # threads; 0.42 / 0.50 on 1), the decoder 1.71 s by torch against 2.29 s by
+                 # ONNX Runtime (2.57 / 3.09 on 1)
+                 "runtime": "onnx_encoder"},
         # GPU: the stock geometry, thresholds and the paper's 32x32 grid
         "quality": {"encoder_side": 1024, "pad_square": True, "mask_stride": 4,
                     "points_per_side": 32, "points_per_batch": 128,
@@ -53,10 +59,11 @@ class MobileSamSegmenter(PointGridSegmenter):
             raise ConfigError(f"encoder_side must be a multiple of 16 in [64, 2048], got {side!r}",
                               field="encoder_side")
         runtime = conf["runtime"]
-        if runtime not in ("torch", "onnx"):
-            raise ConfigError(f"runtime must be 'torch' or 'onnx', got {runtime!r}", field="runtime")
-        if runtime == "onnx" and self.device.type != "cpu":
-            raise ConfigError(f"runtime 'onnx' runs on the CPU only, not on {self.device}; "
+        if runtime not in RUNTIMES:
+            raise ConfigError(f"runtime must be 'torch', 'onnx' or 'onnx_encoder', got {runtime!r}",
+                              field="runtime")
+        if runtime != "torch" and self.device.type != "cpu":
+            raise ConfigError(f"runtime {runtime!r} runs on the CPU only, not on {self.device}; "
                               "use runtime 'torch' there", field="runtime")
 
     def _weights(self) -> Path:
@@ -78,13 +85,16 @@ class MobileSamSegmenter(PointGridSegmenter):
         return lambda x: encode_tinyvit(encoder, x)
 
     def _accelerate(self, generator: AreaGenerator) -> AreaGenerator:
-        if self.conf["runtime"] != "onnx":
+        runtime = self.conf["runtime"]
+        if runtime == "torch":
             return generator
         from .onnx_runtime import OnnxDecoder, OnnxEncoder
 
         version = self.model_version
         generator.encode = OnnxEncoder(generator.sam.image_encoder, version)
-        generator.decoder = OnnxDecoder(generator.decoder, self.conf["points_per_batch"], version)
+        if runtime == "onnx":
+            generator.decoder = OnnxDecoder(generator.decoder, self.conf["points_per_batch"],
+                                            version)
         return generator
 
     def _geometry(self) -> tuple[int, bool]:

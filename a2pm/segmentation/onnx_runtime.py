@@ -1,9 +1,12 @@
-"""MobileSAM's encoder and our mask decoder run by ONNX Runtime on the CPU.
+"""MobileSAM's encoder and our mask decoder's transformer run by ONNX Runtime on the CPU.
 
-Measured on 2 vCPUs (issue 13), a 640x480 image: 4.87 s against torch's 5.27 s on
-2 threads, 7.55 s against 9.76 s on 1 (the thread count of each image when a pair's
-two run at once), the same boxes on 14 dev images; tests/a2pm/test_segmentation_onnx.py
-holds the outputs to a stated tolerance.
+Measured on 2 vCPUs (issue 13), a 640x480 image, with :mod:`a2pm.allocator`'s
+settings (8 dev images, the same boxes): the encoder 0.28 s against torch's 0.34 s on
+2 threads (0.42 / 0.50 s on 1, the thread count of each image when a pair's two run
+at once); the decoder 2.29 s against torch's 1.71 s (3.09 / 2.57 s on 1).  So the CPU
+preset runs ``onnx_encoder``: this module's encoder, torch's decoder.  (Before the
+allocator's settings torch's decoder page-faulted and ONNX Runtime's was the faster.)
+tests/a2pm/test_segmentation_onnx.py holds the outputs to a stated tolerance.
 
 The graphs are not shipped: at first use each one is exported from the weights
 the package installed (torch's TorchScript exporter, about 13 s) into
@@ -41,7 +44,7 @@ __all__ = ["OnnxGraph", "OnnxEncoder", "OnnxDecoder", "onnx_dir"]
 
 logger = logging.getLogger(__name__)
 
-EXPORT_VERSION = "1"  # bump when the exported graphs change for the same inputs
+EXPORT_VERSION = "2"  # bump when the exported graphs change for the same inputs
 OPSET = 18
 
 
@@ -230,15 +233,16 @@ class _Decode(torch.nn.Module):
     def forward(self, src, pe, k1, v1, q1, points):
         ctx = DecoderContext(src=src, pe=pe, k1=k1, v1=v1, q1=q1, grid=self.grid,
                              input_side=self.input_side)
-        return self.decoder.decode(ctx, points)
+        return self.decoder.decode_tokens(ctx, points)
 
 
 _CTX = ("src", "pe", "k1", "v1", "q1")
 
 
 class OnnxDecoder:
-    """:class:`FastMaskDecoder`'s ``prepare`` (torch, once an image) and ``decode`` (ONNX,
-    a graph per token grid at a fixed batch; a shorter batch is padded)."""
+    """:class:`FastMaskDecoder`'s ``prepare`` (torch, once an image), ``decode_tokens``
+    (ONNX, a graph per token grid at a fixed batch; a shorter batch is padded) and
+    ``masks`` (torch: it runs on the prompts the IoU gate passes, a varying batch)."""
 
     def __init__(self, decoder: FastMaskDecoder, batch: int, weights_version: str,
                  directory: Path | None = None):
@@ -246,31 +250,34 @@ class OnnxDecoder:
         self.batch = int(batch)
         self.graphs = _Graphs("fast_mask_decoder", weights_version, directory)
         self.prepare = decoder.prepare
+        self.masks = decoder.masks
         self.points_tensor = decoder.points_tensor
-        self.mask_stride = decoder.mask_stride
 
     def graph(self, ctx: DecoderContext) -> OnnxGraph:
-        spec = (ctx.grid, ctx.input_side, self.batch, self.mask_stride)
+        spec = (ctx.grid, ctx.input_side, self.batch)
         return self.graphs.get(
             spec, lambda: _Decode(self.decoder, ctx.grid, ctx.input_side),
             lambda: (*(getattr(ctx, n) for n in _CTX), torch.zeros(self.batch, 2)),
-            [*_CTX, "points"], ["masks", "iou"])
+            [*_CTX, "points"], ["keys", "hyper", "iou"])
 
-    def decode(self, ctx: DecoderContext, points: torch.Tensor,
-               ) -> tuple[torch.Tensor, torch.Tensor]:
+    def decode_tokens(self, ctx: DecoderContext, points: torch.Tensor,
+                      ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         graph = self.graph(ctx)
         ctx_arrays = [getattr(ctx, n).numpy() for n in _CTX]
         pts = points.detach().cpu().numpy().astype(np.float32).reshape(-1, 2)
-        masks, ious = [], []
+        parts = []
         for start in range(0, len(pts), self.batch):
             chunk = pts[start:start + self.batch]
             n = len(chunk)
             if n < self.batch:  # pad with copies of the first point; their outputs are dropped
                 chunk = np.concatenate([chunk, np.repeat(chunk[:1], self.batch - n, axis=0)])
-            m, iou = graph.run(*ctx_arrays, chunk)
-            masks.append(m[:n])
-            ious.append(iou[:n])
-        return torch.from_numpy(np.concatenate(masks)), torch.from_numpy(np.concatenate(ious))
+            parts.append([a[:n] for a in graph.run(*ctx_arrays, chunk)])
+        return tuple(torch.from_numpy(np.concatenate(a)) for a in zip(*parts))
+
+    def decode(self, ctx: DecoderContext, points: torch.Tensor,
+               ) -> tuple[torch.Tensor, torch.Tensor]:
+        keys, hyper, iou = self.decode_tokens(ctx, points)
+        return self.masks(keys, hyper, ctx.grid), iou
 
 
 def main() -> None:
@@ -279,14 +286,17 @@ def main() -> None:
     from . import get_segmenter
 
     seg = get_segmenter("mobilesam", device="cpu")
-    if seg.conf["runtime"] != "onnx":
+    if seg.conf["runtime"] == "torch":
         print("the CPU preset does not run ONNX: nothing to export")
         return
     rng = np.random.default_rng(0)
     w, h = seg.conf["size"]
     seg.segment(rng.integers(0, 255, (h, w, 3), dtype=np.uint8))
     gen = seg.generator()
-    for g in [*gen.encode.graphs.values(), *gen.decoder.graphs.values()]:
+    graphs = [*gen.encode.graphs.values()]
+    if isinstance(gen.decoder, OnnxDecoder):
+        graphs += gen.decoder.graphs.values()
+    for g in graphs:
         print(g.path, "exported" if g.exported else "found")
 
 

@@ -146,6 +146,25 @@ def test_fast_decoder_matches_stock_decoder():
         FastMaskDecoder(sam, mask_stride=5)
 
 
+def test_masks_of_a_subset_of_prompts_equal_those_of_the_whole_batch():
+    """The generator decodes masks only for the prompts its IoU gate passes."""
+    sam = load_mobilesam(torch.device("cpu"))
+    torch.manual_seed(1)
+    emb = torch.randn(1, 256, 30, 40)
+    pts = torch.rand(12, 2) * torch.tensor([640.0, 480.0])
+    dec = FastMaskDecoder(sam, mask_stride=8)
+    with torch.inference_mode():
+        ctx = dec.prepare(emb, 640.0)
+        masks, iou = dec.decode(ctx, pts)
+        keys, hyper, iou2 = dec.decode_tokens(ctx, pts)
+        rows = torch.tensor([1, 4, 5, 11])
+        some = dec.masks(keys[rows], hyper[rows], ctx.grid)
+    assert masks.shape == (12, 3, 60, 80)
+    assert torch.equal(iou, iou2)
+    torch.testing.assert_close(some, masks[rows], atol=1e-5, rtol=1e-5)
+    assert not torch.allclose(masks[0], masks[1])  # the prompts do give different masks
+
+
 def test_encoder_at_any_size():
     sam = load_mobilesam(torch.device("cpu"))
     assert embedding_shape(480, 640) == (30, 40)

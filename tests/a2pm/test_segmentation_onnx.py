@@ -30,7 +30,8 @@ IOU_TOL = 1e-4
 
 @pytest.fixture(scope="module")
 def runtimes():
-    return {r: get_segmenter("mobilesam", {"runtime": r}, device="cpu") for r in ("torch", "onnx")}
+    return {r: get_segmenter("mobilesam", {"runtime": r}, device="cpu")
+            for r in ("torch", "onnx", "onnx_encoder")}
 
 
 def _image(path: Path) -> np.ndarray:
@@ -38,7 +39,11 @@ def _image(path: Path) -> np.ndarray:
 
 
 def test_cpu_preset_runs_onnx_and_says_so(runtimes):
-    assert get_segmenter("mobilesam", device="cpu").conf["runtime"] == "onnx"
+    assert get_segmenter("mobilesam", device="cpu").conf["runtime"] == "onnx_encoder"
+    gen = runtimes["onnx_encoder"].generator()
+    assert type(gen.encode).__name__ == "OnnxEncoder"
+    assert type(gen.decoder).__name__ == "FastMaskDecoder"  # the decoder by torch
+    assert type(runtimes["onnx"].generator().decoder).__name__ == "OnnxDecoder"
     assert get_segmenter("mobilesam", {"preset": "quality"}, device="cpu").conf["runtime"] == "torch"
     # the runtime is part of the settings, hence of the cache key
     a, b = runtimes["torch"], runtimes["onnx"]
@@ -66,12 +71,18 @@ def test_encoder_and_decoder_within_tolerance(runtimes):
     # the padding of a short batch does not leak into its outputs
     m5, i5 = go.decoder.decode(ctx, pts[16:])
     assert torch.equal(m5, mo[16:]) and torch.equal(i5, io[16:])
+    # the graph's token outputs, from which the generator decodes the masks it keeps
+    kt, ht, _ = gt.decoder.decode_tokens(ctx, pts)
+    ko, ho, _ = go.decoder.decode_tokens(ctx, pts)
+    assert ko.shape == kt.shape == (21, 1200, 256) and ho.shape == ht.shape == (21, 3, 32)
+    assert float((ko - kt).abs().max()) <= LOGIT_TOL and float((ho - ht).abs().max()) <= LOGIT_TOL
 
 
+@pytest.mark.parametrize("runtime", ["onnx", "onnx_encoder"])
 @pytest.mark.parametrize("path", IMAGES, ids=["rgbd", "indoor"])
-def test_boxes_equal_torch(runtimes, path):
+def test_boxes_equal_torch(runtimes, path, runtime):
     img = _image(path)
-    st, so = runtimes["torch"].segment(img), runtimes["onnx"].segment(img)
+    st, so = runtimes["torch"].segment(img), runtimes[runtime].segment(img)
     assert len(st) >= 10
     assert abs(len(st) - len(so)) <= max(1, len(st) // 20)
     iou = box_iou(st.boxes, so.boxes)
@@ -144,7 +155,7 @@ def test_unwritable_directory_keeps_the_graph_in_memory(tmp_path):
 def test_bad_runtime_is_a_config_error():
     with pytest.raises(ConfigError) as err:
         get_segmenter("mobilesam", {"runtime": "tensorrt"}, device="cpu")
-    assert err.value.field == "runtime" and "'torch' or 'onnx'" in str(err.value)
+    assert err.value.field == "runtime" and "'torch', 'onnx' or 'onnx_encoder'" in str(err.value)
 
 
 def test_onnx_dir_follows_the_environment(tmp_path, monkeypatch):
