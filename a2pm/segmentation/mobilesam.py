@@ -60,8 +60,8 @@ class MobileSamSegmenter(PointGridSegmenter):
                               field="encoder_side")
         runtime = conf["runtime"]
         if runtime not in RUNTIMES:
-            raise ConfigError(f"runtime must be 'torch', 'onnx' or 'onnx_encoder', got {runtime!r}",
-                              field="runtime")
+            allowed = ", ".join(map(repr, RUNTIMES[:-1])) + f" or {RUNTIMES[-1]!r}"
+            raise ConfigError(f"runtime must be {allowed}, got {runtime!r}", field="runtime")
         if runtime != "torch" and self.device.type != "cpu":
             raise ConfigError(f"runtime {runtime!r} runs on the CPU only, not on {self.device}; "
                               "use runtime 'torch' there", field="runtime")
