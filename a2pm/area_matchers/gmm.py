@@ -121,7 +121,10 @@ def em_diagonal(mix: Mixtures, samples: torch.Tensor, sample_mask: torch.Tensor,
     # [x^2, y^2, x, y, 1] of each draw relative to its match
     feats = torch.cat([local * local, local, torch.ones_like(local[..., :1])], dim=2).float()
     # the nb live components of its own area nearest each match (flat indices into N*K)
-    d2 = ((pts[:, None, :] - mix.means[area]) ** 2).sum(2)
+    means = mix.means[area]                                      # M x K x 2
+    dx, dy = pts[:, 0, None] - means[..., 0], pts[:, 1, None] - means[..., 1]
+    d2 = dx * dx + dy * dy  # not a sum over a last axis of 2: torch is slow at those
+    del means, dx, dy
     d2.masked_fill_(~(mix.weights[area] > 0), math.inf)
     idx = d2.topk(nb, dim=1, largest=False).indices + (area * k)[:, None]  # M x L
     del d2
