@@ -23,7 +23,7 @@ import numpy as np
 from . import allocator
 from .area_graph import AreaGraph
 from .area_matchers import available_area_matchers, get_area_matcher
-from .cache import Cache, NullCache
+from .cache import Cache, NullCache, content_key
 from .config import merge_conf
 from .device import resolve_device
 from .errors import ConfigError
@@ -38,6 +38,9 @@ from .segmentation import get_segmenter
 __all__ = ["Pipeline", "MatchResult", "match"]
 
 log = logging.getLogger(__name__)
+
+#: bump when AreaGraph.build's output changes, so cached graphs of older code are not reused
+GRAPH_VERSION = "1"
 
 
 @dataclass(frozen=True)
@@ -149,8 +152,13 @@ class Pipeline:
     def segment(self, image: np.ndarray, segmenter: str | None = None,
                 conf: Mapping[str, Any] | None = None):
         """Boxes of one image, cached by content; returns (segmentation, cache hit)."""
+        segmentation, hit, _ = self._segment(image, segmenter, conf)
+        return segmentation, hit
+
+    def _segment(self, image, segmenter, conf):
         seg = self._part("segmenter", segmenter or self.conf["segmenter"], conf)
-        return self.cache.get_or_compute(seg.cache_key(image), lambda: seg.segment(image))
+        key = seg.cache_key(image)
+        return (*self.cache.get_or_compute(key, lambda: seg.segment(image)), key)
 
     def prepare(self, image: np.ndarray, area: str | None = None,
                 area_conf: Mapping[str, Any] | None = None, segmenter: str | None = None,
@@ -173,12 +181,24 @@ class Pipeline:
         return {**hits, "segmentation": hit}
 
     def graph(self, image: np.ndarray, segmenter=None, conf=None, timer: _Timer | None = None):
+        """The area graph of one image and whether its segmentation was cached.  With a
+        cache the graph is kept too, keyed by the segmentation's key (building it, k-means
+        and all, took 10-20 ms an image)."""
         timer = timer or _Timer()
         with timer("segmentation"):
-            segmentation, hit = self.segment(image, segmenter, conf)
+            segmentation, hit, seg_key = self._segment(image, segmenter, conf)
         with timer("area_graph"):
-            graph = AreaGraph.build(segmentation.boxes, image_size=(image.shape[1], image.shape[0]))
-        return graph, hit
+            size = (image.shape[1], image.shape[0])
+
+            def build():
+                return AreaGraph.build(segmentation.boxes, image_size=size)
+            if not self.cache.enabled:
+                return build(), hit
+            key = content_key(seg_key.encode(), "area_graph",
+                              {"conf": dict(AreaGraph.default_conf), "image_size": size},
+                              GRAPH_VERSION)
+            data, _ = self.cache.get_or_compute(key, lambda: build().to_dict())
+            return AreaGraph.from_dict(data), hit
 
     def _per_image(self, image: np.ndarray, am, pm, size: int, segmenter, segmenter_conf):
         """One image's cached products for a match (its graph, the area matcher's maps, the

@@ -101,9 +101,31 @@ def test_prepare_fills_the_per_image_caches(tmp_path, rgbd_pair):
     after = pipeline.cache.stats()
     # descriptor maps were cached too: what was computed is XFeat's point features (the
     # whole images' and the crops', stored by content as the sparse matchers' products) and
-    # DMESA's area crops of each image (they need the graph, which prepare does not build)
+    # each image's area graph and DMESA's area crops of each image (they need the graph,
+    # which prepare does not build)
     extracted = pipeline._part("matcher", "xfeat", None).feature_stats["extractions"]
-    assert after["computes"] == before["computes"] + extracted + 2
+    assert after["computes"] == before["computes"] + extracted + 2 + 2
+
+
+def test_the_area_graph_is_cached_and_equals_a_fresh_build(tmp_path, rgbd_pair):
+    from a2pm.area_graph import AreaGraph
+    a, _, _ = rgbd_pair
+    first = Pipeline(cache=Cache(tmp_path / "cache"))
+    graph, _ = first.graph(a)
+    computes = first.cache.stats()["computes"]
+    again, hit = first.graph(a)
+    assert hit and first.cache.stats()["computes"] == computes  # neither segmented nor built
+    segmentation, _ = first.segment(a)
+    fresh = AreaGraph.build(segmentation.boxes, image_size=(a.shape[1], a.shape[0]))
+    assert graph.to_dict() == again.to_dict() == fresh.to_dict()
+    assert len(fresh.nodes_at_level(1)) > 0
+    first.cache.close()
+    # another process on the same directory finds it on disk
+    other = Pipeline(cache=Cache(tmp_path / "cache"))
+    assert other.graph(a)[0].to_dict() == fresh.to_dict()
+    assert other.cache.stats()["computes"] == 0
+    # without a cache it is built each time, the same
+    assert Pipeline().graph(a)[0].to_dict() == fresh.to_dict()
 
 
 def test_areas_of_unrelated_images_give_a_well_formed_result(pipeline, rgbd_pair, data_dir):
