@@ -217,6 +217,13 @@ def _dual_softmax_block(a: torch.Tensor, b: torch.Tensor, inv_t: float):
     return row_arg, row_val.square_().div_(rows), mutual
 
 
+#: an item's similarity matrix up to this many floats is worked on whole (16 MB: an area crop
+#: against an image, 576 x 4800, stays in the last-level cache); a larger one (an image against
+#: an image, 4800 x 4800: 92 MB) goes in blocks of :data:`_CPU_BLOCK_ROWS` rows, twice
+_CPU_RESIDENT = 2 ** 22
+_CPU_BLOCK_ROWS = 256
+
+
 def _dual_softmax_items_cpu(a: torch.Tensor, b: torch.Tensor, inv_t: float):
     """:func:`_dual_softmax_block` on the CPU, one item at a time in one reused buffer.
 
@@ -225,32 +232,55 @@ def _dual_softmax_items_cpu(a: torch.Tensor, b: torch.Tensor, inv_t: float):
     a 640x480 image: 11 MB) stays in the last-level cache and is never freshly
     allocated (a batch of them is hundreds of MB: every pass then goes to memory and
     every block page-faults), and because numpy's row argmax is about twice as fast
-    as torch's ``max(dim)`` on rows this long.
+    as torch's ``max(dim)`` on rows this long.  An item larger than
+    :data:`_CPU_RESIDENT` goes through :func:`_item_cpu` in row blocks, computing
+    each block twice (its column sums then add up in another order: confidences
+    within float rounding, ~5e-7).
     """
     n, na, _ = a.shape
     nb = b.shape[1]
     a1, b1 = _shifted_factors(a, b, inv_t)
     b1 = b1.transpose(1, 2).contiguous()
-    e = a.new_empty(na, nb)
-    en = e.numpy()
-    rows_ = np.arange(na)
+    block = na if na * nb <= _CPU_RESIDENT else _CPU_BLOCK_ROWS
+    buf = a.new_empty(min(block, na), nb)
     best = np.empty((n, na), dtype=np.int64)
-    conf = np.empty((n, na), dtype=en.dtype)
+    conf = np.empty((n, na), dtype=buf.numpy().dtype)
     mutual = np.empty((n, na), dtype=bool)
     for i in range(n):
-        torch.mm(a1[i], b1[0 if len(b1) == 1 else i], out=e)
-        e.exp_()
-        rows = e.sum(dim=1).clamp_min_(1e-30)
-        cols = e.sum(dim=0).clamp_min_(1e-30)
-        e.mul_(cols.rsqrt_()[None, :])
-        arg = en.argmax(axis=1)
-        val = en[rows_, arg]
-        e.mul_(rows.rsqrt()[:, None])
-        col_max = e.amax(dim=0).numpy()
-        mutual[i] = en[rows_, arg] >= col_max[arg]
-        best[i] = arg
-        conf[i] = val * val / rows.numpy()
+        best[i], conf[i], mutual[i] = _item_cpu(a1[i], b1[0 if len(b1) == 1 else i], buf, block)
     return torch.from_numpy(best), torch.from_numpy(conf), torch.from_numpy(mutual)
+
+
+def _item_cpu(a1: torch.Tensor, b1t: torch.Tensor, buf: torch.Tensor, block: int):
+    """One item of :func:`_dual_softmax_items_cpu`: ``e = exp(a1 @ b1t)`` in ``block`` rows
+    at a time (``buf`` holds one block); with more than one block, the first pass sums the
+    rows and columns and the second recomputes each block for the maxima."""
+    na, nb = a1.shape[0], b1t.shape[1]
+    spans = [(r0, min(r0 + block, na)) for r0 in range(0, na, block)]
+    rows = a1.new_empty(na)
+    cols = a1.new_zeros(nb)
+    for r0, r1 in spans:
+        e = torch.mm(a1[r0:r1], b1t, out=buf[:r1 - r0]).exp_()
+        rows[r0:r1] = e.sum(dim=1)
+        cols += e.sum(dim=0)
+    rows.clamp_min_(1e-30)
+    cols = cols.clamp_min_(1e-30).rsqrt_()[None, :]
+    best = np.empty(na, dtype=np.int64)
+    val = np.empty(na, dtype=buf.numpy().dtype)
+    mine = np.empty(na, dtype=val.dtype)
+    col_max = a1.new_zeros(nb)  # e >= 0
+    for r0, r1 in spans:
+        e = buf[:r1 - r0]
+        if len(spans) > 1:
+            torch.mm(a1[r0:r1], b1t, out=e).exp_()
+        en, here = e.numpy(), np.arange(r1 - r0)
+        e.mul_(cols)
+        best[r0:r1] = arg = en.argmax(axis=1)
+        val[r0:r1] = en[here, arg]
+        e.mul_(rows[r0:r1].rsqrt()[:, None])
+        torch.maximum(col_max, e.amax(dim=0), out=col_max)
+        mine[r0:r1] = en[here, arg]
+    return best, val * val / rows.numpy(), mine >= col_max.numpy()[best]
 
 
 def _first_per_column(best: torch.Tensor, mutual: torch.Tensor) -> torch.Tensor:

@@ -107,6 +107,32 @@ def test_the_cpu_path_equals_the_batched_path_bit_for_bit():
     assert (got[2] & (got[0][2] == torch.arange(144))).float().mean() > 0.95
 
 
+def test_an_item_too_large_for_the_cache_goes_in_row_blocks(monkeypatch):
+    # an image against an image: rows in blocks, each computed twice; the matches are the
+    # batched path's, the confidences within float rounding (column sums in another order)
+    g = torch.Generator().manual_seed(2)
+    a = F.normalize(torch.randn(1, 1000, 64, generator=g), dim=2)
+    b = F.normalize(torch.randn(1, 1200, 64, generator=g), dim=2)
+    b[0, :1000] = F.normalize(a[0] + 0.2 * torch.randn(1000, 64, generator=g), dim=1)
+    ref = coarse_module._dual_softmax_block(a, b, 10.0)
+    whole = coarse_module._dual_softmax_items_cpu(a, b, 10.0)
+    monkeypatch.setattr(coarse_module, "_CPU_RESIDENT", 1000 * 1200 - 1)
+    monkeypatch.setattr(coarse_module, "_CPU_BLOCK_ROWS", 96)  # 11 blocks, the last one short
+    blocks, item = [], coarse_module._item_cpu
+
+    def spy(a1, b1t, buf, block):
+        blocks.append(block)
+        return item(a1, b1t, buf, block)
+    monkeypatch.setattr(coarse_module, "_item_cpu", spy)
+    blocked = coarse_module._dual_softmax_items_cpu(a, b, 10.0)
+    assert blocks == [96]
+    assert all(torch.equal(x, y) for x, y in zip(whole, ref))
+    assert torch.equal(blocked[0], ref[0]) and torch.equal(blocked[2], ref[2])
+    torch.testing.assert_close(blocked[1], ref[1], atol=1e-6, rtol=1e-5)
+    assert float(ref[1][ref[2]].median()) < 0.5  # not saturated at 1: they could differ
+    assert (blocked[2][0] & (blocked[0][0][:1000] == torch.arange(1000))).float().mean() > 0.85
+
+
 def test_identical_descriptors_give_one_match_per_column_at_most():
     a = torch.ones(1, 50, 8) / np.sqrt(8)
     best, conf = mutual_dual_softmax(a, a.clone(), 0.02)

@@ -1,4 +1,4 @@
-"""LightGlue's cross-attention through the fused kernel: the package's messages, the same matches."""
+"""LightGlue's cross-attention by the fused kernel: the package's messages, the same matches."""
 
 import types
 
@@ -27,7 +27,8 @@ def test_every_block_is_fused_and_gives_the_package_messages(name, net, layers):
     gen = torch.Generator().manual_seed(0)
     with torch.inference_mode():
         for block in blocks:
-            x0, x1 = torch.randn(1, 700, dim, generator=gen), torch.randn(1, 513, dim, generator=gen)
+            x0 = torch.randn(1, 700, dim, generator=gen)
+            x1 = torch.randn(1, 513, dim, generator=gen)
             fused = block(x0, x1)
             package = type(block).forward(block, x0, x1)
             for a, b in zip(fused, package):
