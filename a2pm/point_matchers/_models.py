@@ -21,8 +21,8 @@ from .cross_attention import fused_cross_attention
 log = logging.getLogger(__name__)
 _lock = threading.Lock()
 
-__all__ = ["xfeat", "lighterglue", "aliked", "aliked_lightglue", "weights_path",
-           "never_prune_to_nothing"]
+__all__ = ["xfeat", "lighterglue", "aliked", "aliked_memory_format", "aliked_lightglue",
+           "weights_path", "never_prune_to_nothing"]
 
 
 def weights_path(package: str, name: str):
@@ -100,7 +100,18 @@ def aliked(device: str, max_keypoints: int, model_name: str = "aliked-n16"):
     with _lock, _quiet():
         model = ALIKED(model_name=model_name, max_num_keypoints=max_keypoints,
                        detection_threshold=-1)
-    return model.to(torch.device(device)).eval()
+    model = model.to(torch.device(device)).eval()
+    if torch.device(device).type == "cpu":
+        # channels-last: oneDNN's convolutions, the channel norm and the descriptor sampling
+        # read each pixel's channels contiguously; 640x480 0.75-0.85 -> 0.53-0.56 s an image
+        # (issue 13's note; the input must be channels-last too: aliked_memory_format)
+        model = model.to(memory_format=torch.channels_last)
+    return model
+
+
+def aliked_memory_format(device) -> torch.memory_format:
+    """The layout :func:`aliked`'s model takes its input in on ``device``."""
+    return torch.channels_last if torch.device(device).type == "cpu" else torch.contiguous_format
 
 
 @functools.lru_cache(maxsize=None)

@@ -53,6 +53,9 @@ class XFeatLighterGlueMatcher(PointMatcher):
 class AlikedLightGlueMatcher(PointMatcher):
     name = "aliked_lightglue"
     quadratic_in_keypoints = True
+    #: 2: ALIKED channels-last on the CPU (the same keypoints within float rounding, a few
+    #: near the top-k cut swapped), so features of the NCHW model are not mixed in
+    features_version = "2"
     default_conf = {
         "max_keypoints": 2048,      # choice: LightGlue's evaluation setting for ALIKED
         "model_name": "aliked-n16",  # the ALIKED variant LightGlue was trained with
@@ -70,6 +73,7 @@ class AlikedLightGlueMatcher(PointMatcher):
         x = image_to_tensor(image, self.device)
         if x.shape[1] == 1:
             x = x.expand(-1, 3, -1, -1)
+        x = x.contiguous(memory_format=_models.aliked_memory_format(self.device))
         feats = model.extract(x, resize=None)
         # top-k mode may return points with zero score where the image has fewer peaks
         valid = feats["keypoint_scores"][0] > 0

@@ -68,6 +68,34 @@ def test_aliked_reaches_the_requested_keypoint_count(kitti_pair):
         assert feats["keypoints"].shape == (n, 2) and feats["descriptors"].shape == (n, 128)
 
 
+def test_aliked_channels_last_keeps_the_keypoints_and_descriptors(kitti_pair):
+    """On the CPU ALIKED runs channels-last; its answer against the package's own layout
+    on a real image: the same keypoints but a few near the top-k cut (float rounding of
+    other convolution kernels), their descriptors and scores within 1e-4."""
+    import copy
+
+    import torch
+
+    from a2pm.point_matchers import _models
+    from a2pm.point_matchers.base import image_to_tensor
+    a, *_ = kitti_pair
+    model = _models.aliked("cpu", 2048, "aliked-n16")
+    assert model.block1.conv1.weight.is_contiguous(memory_format=torch.channels_last)
+    nchw = copy.deepcopy(model).to(memory_format=torch.contiguous_format)
+    x = image_to_tensor(a, torch.device("cpu"))
+    with torch.inference_mode():
+        fast = model.extract(x.contiguous(memory_format=torch.channels_last), resize=None)
+        ref = nchw.extract(x, resize=None)
+        mine = get_matcher("aliked_lightglue").extract(a)
+    assert np.array_equal(mine["keypoints"], fast["keypoints"][0].numpy())  # the adapter's
+    dist, j = torch.cdist(ref["keypoints"][0], fast["keypoints"][0]).min(dim=1)
+    twin = dist < 1e-3
+    assert twin.float().mean() > 0.85
+    for key in ("descriptors", "keypoint_scores"):
+        diff = (ref[key][0][twin] - fast[key][0][j[twin]]).abs().max()
+        assert float(diff) < 1e-4
+
+
 def test_gray_and_colour_inputs_both_work(data_dir):
     rgb = read_image(data_dir / "rgbd" / "color" / "1.png")
     assert rgb.ndim == 3
