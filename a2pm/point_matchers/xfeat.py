@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from typing import Sequence
 
 import numpy as np
@@ -15,17 +16,51 @@ __all__ = ["XFeatMatcher", "XFeatStarMatcher", "mutual_nearest", "xfeat_sparse"]
 
 
 def mutual_nearest(desc0: torch.Tensor, desc1: torch.Tensor, min_sim: float = -1.0):
-    """Indices of mutual nearest neighbours of L2-normalised descriptors, and their similarity."""
+    """Indices of mutual nearest neighbours of L2-normalised descriptors, and their similarity
+    (of equal similarities, the first index wins, as with ``argmax``)."""
     if len(desc0) == 0 or len(desc1) == 0:
         empty = torch.zeros(0, dtype=torch.long, device=desc0.device)
         return empty, empty, torch.zeros(0, device=desc0.device)
-    sim = desc0 @ desc1.t()
-    best01 = sim.argmax(dim=1)
-    best10 = sim.argmax(dim=0)
     idx0 = torch.arange(len(desc0), device=desc0.device)
-    sim01 = sim[idx0, best01]
+    if desc0.device.type == "cpu":
+        best01, sim01, best10 = _nearest_cpu(desc0, desc1)
+    else:
+        sim = desc0 @ desc1.t()
+        best01 = sim.argmax(dim=1)
+        best10 = sim.argmax(dim=0)
+        sim01 = sim[idx0, best01]
     keep = (best10[best01] == idx0) & (sim01 > min_sim)
     return idx0[keep], best01[keep], sim01[keep]
+
+
+#: rows of the similarity matrix per block on the CPU (512 x 8000 floats: 16 MB)
+_CPU_BLOCK_ROWS = 512
+
+
+def _nearest_cpu(desc0: torch.Tensor, desc1: torch.Tensor):
+    """Each row's best column, its similarity, and each column's best row, in blocks of
+    rows: the 8000 x 8000 similarities of XFeat* (256 MB) are never held, and no argmax
+    runs down a column of them (torch took 185 ms for each of the two argmaxes of a 480 px
+    crop pair's 7072^2).  A column's best row is kept across blocks by a strict ``>``, so
+    the first of equal rows wins, as in ``argmax``."""
+    n0, n1 = len(desc0), len(desc1)
+    d1t = desc1.t().contiguous()
+    buf = desc0.new_empty(min(_CPU_BLOCK_ROWS, n0), n1)
+    best01 = np.empty(n0, dtype=np.int64)
+    sim01 = np.empty(n0, dtype=buf.numpy().dtype)
+    col_val = desc0.new_full((n1,), -math.inf)
+    col_arg = torch.zeros(n1, dtype=torch.long)
+    for r0 in range(0, n0, _CPU_BLOCK_ROWS):
+        r1 = min(r0 + _CPU_BLOCK_ROWS, n0)
+        s = torch.mm(desc0[r0:r1], d1t, out=buf[:r1 - r0])
+        sn = s.numpy()
+        best01[r0:r1] = arg = sn.argmax(axis=1)  # numpy's row argmax: twice torch's speed
+        sim01[r0:r1] = sn[np.arange(r1 - r0), arg]
+        val, row = s.max(dim=0)
+        better = val > col_val
+        col_val = torch.where(better, val, col_val)
+        col_arg = torch.where(better, row + r0, col_arg)
+    return torch.from_numpy(best01), torch.from_numpy(sim01), col_arg
 
 
 def xfeat_sparse(image: np.ndarray, device, conf) -> dict:
