@@ -103,7 +103,7 @@ def aliked(device: str, max_keypoints: int, model_name: str = "aliked-n16"):
     model = model.to(torch.device(device)).eval()
     if torch.device(device).type == "cpu":
         # channels-last: oneDNN's convolutions, the channel norm and the descriptor sampling
-        # read each pixel's channels contiguously; 640x480 0.75-0.85 -> 0.53-0.56 s an image
+        # read each pixel's channels contiguously: 0.89 -> 0.55 s a 640 px image
         # (issue 13's note; the input must be channels-last too: aliked_memory_format)
         model = model.to(memory_format=torch.channels_last)
     return model
