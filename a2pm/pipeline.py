@@ -93,7 +93,7 @@ class Pipeline:
         # choice (issue 11): the best measured combination over the dev pose sets at <= 3 s a
         # warm 640x480 pair on 2 CPU cores (docs/results.md, "Which combination is best"):
         # ALIKED+LightGlue alone, AUC@10 mean 76.9 over indoor / kitti00 / rgbd against 76.3
-        # for DMESA + ALIKED+LightGlue (2.0-2.1 s, 1.7x plain's 1.2 s since issue 13's speed-ups;
+        # for DMESA + ALIKED+LightGlue (1.6-2.1 s, 1.7x plain's 0.9-1.2 s since issue 13's speed-ups;
         # +7 on temple, -1.1 on kitti00) and 73.5 for DMESA + XFeat+LighterGlue.  area="dmesa" /
         # "mesa" on request.
         "area": "none",
