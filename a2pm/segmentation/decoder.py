@@ -12,9 +12,11 @@ reordered, gets the same masks with far less work:
   with the raw tokens), and a softmax-weighted sum commutes with the value
   projection.  An attention from N image tokens to 7 prompt tokens folds the
   output projection into the 7 values (a rank-56 update).
-- On CPU, softmax over the 7 prompt tokens is done element-wise (torch's kernel is
-  6x slower on rows that short), and the two transposed convolutions run as
-  channel-last matrix products (no layout copies).
+- The image-to-prompt attention's logits are laid out ``(B, heads, 7, N)``, so its
+  softmax over the 7 prompt tokens is element-wise work across rows of N
+  contiguous numbers (torch's softmax kernel is 6x slower on rows of 7, and
+  reducing over 7 numbers at a time was 8-23 % of the decoder), and the two
+  transposed convolutions run as channel-last matrix products (no layout copies).
 - Masks can be decoded at a coarser stride than the stock 4 px of the encoder
   input: the last (stride 8) or both (stride 16) 2x2 transposed convolutions are
   then applied with their kernels averaged over the skipped sub-pixels.  (Pooling
@@ -60,12 +62,12 @@ def _heads(x: torch.Tensor, n: int) -> torch.Tensor:
     return x.reshape(*lead, t, n, c // n).transpose(-3, -2)
 
 
-def _softmax_short(x: torch.Tensor) -> torch.Tensor:
-    """Softmax over a short last axis (the 7 prompt tokens): torch's kernel is slow
-    on rows this short, plain element-wise ops are not."""
-    x = x - x.amax(dim=-1, keepdim=True)
+def _softmax_tokens(x: torch.Tensor) -> torch.Tensor:
+    """Softmax of ``(B, heads, T, N)`` logits over the T prompt tokens (axis 2): each
+    step works on whole rows of N image tokens, not on rows of T numbers."""
+    x = x - x.amax(dim=2, keepdim=True)
     x = x.exp_()
-    return x.div_(x.sum(dim=-1, keepdim=True))
+    return x.div_(x.sum(dim=2, keepdim=True))
 
 
 def _merge_heads(x: torch.Tensor) -> torch.Tensor:
@@ -206,17 +208,17 @@ class FastMaskDecoder:
         kt = _heads(a.k_proj(tok_k), nh)                              # (B, nh, T, d)
         vt = _heads(a.v_proj(tok_v), nh)                              # (B, nh, T, d)
         if img_q is not None:
-            # (N, nh*d) @ block-diagonal (B, nh*d, nh*T): logits laid out as (B, N, nh*T)
+            # block-diagonal (B, nh*T, nh*d) @ (nh*d, N): logits laid out as (B, nh, T, N)
             eye = torch.eye(nh, device=kt.device, dtype=kt.dtype)
-            kbd = torch.einsum("bhtd,hg->bhdgt", kt, eye).reshape(B, nh * d, nh * T)
-            logits = torch.matmul(img_q, kbd).view(B, -1, nh, T)
+            kbd = torch.einsum("bhtd,hg->bhtgd", kt, eye).reshape(B, nh * T, nh * d)
+            logits = torch.matmul(kbd, img_q.t()).view(B, nh, T, -1)
         else:
             wq = a.q_proj.weight.view(nh, d, C)
             m = torch.matmul(kt, wq) / math.sqrt(d)                   # (B, nh, T, C)
             c = (kt * a.q_proj.bias.view(nh, 1, d)).sum(-1) / math.sqrt(d)  # (B, nh, T)
-            logits = torch.baddbmm(c.view(B, 1, nh * T), keys_pe,
-                                   m.reshape(B, nh * T, C).transpose(1, 2)).view(B, -1, nh, T)
-        attn = _softmax_short(logits).reshape(B, -1, nh * T)          # (B, N, nh*T)
+            logits = torch.baddbmm(c.view(B, nh * T, 1), m.reshape(B, nh * T, C),
+                                   keys_pe.transpose(1, 2)).view(B, nh, T, -1)
+        attn = _softmax_tokens(logits).view(B, nh * T, -1).transpose(1, 2)  # (B, N, nh*T)
         wo = a.out_proj.weight.view(C, nh, d)                         # (C, nh, d)
         # each head's attention sums to 1 over its T tokens: the output bias, split
         # over the heads, rides along in the rank-(nh*T) update

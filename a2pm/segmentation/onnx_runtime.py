@@ -44,7 +44,7 @@ __all__ = ["OnnxGraph", "OnnxEncoder", "OnnxDecoder", "onnx_dir"]
 
 logger = logging.getLogger(__name__)
 
-EXPORT_VERSION = "2"  # bump when the exported graphs change for the same inputs
+EXPORT_VERSION = "3"  # bump when the exported graphs change for the same inputs
 OPSET = 18
 
 
