@@ -12,6 +12,7 @@ from ..cache import NullCache, content_key
 from ..config import merge_conf
 from ..device import resolve_device
 from ..image_io import check_image
+from ..parallel import both
 
 __all__ = ["Matches", "PointMatcher", "feature_tensor", "image_to_tensor", "pad_to"]
 
@@ -119,13 +120,23 @@ class PointMatcher:
         image with a side under :attr:`min_side` is matched padded (:func:`pad_to`)."""
         image0 = check_image(image0, "image0")
         image1 = check_image(image1, "image1")
-        shape0, shape1 = image0.shape, image1.shape
+        if self.per_image_features:
+            return self._match_per_image([(image0, image1)])[0]
         with torch.inference_mode():
-            if self.per_image_features:
-                m = self.match_features(self.features(image0), self.features(image1))
-            else:
-                m = self._match(pad_to(image0, self.min_side), pad_to(image1, self.min_side))
-            return m.inside(shape0, shape1)
+            m = self._match(pad_to(image0, self.min_side), pad_to(image1, self.min_side))
+        return m.inside(image0.shape, image1.shape)
+
+    def _match_per_image(self, pairs: Sequence[tuple[np.ndarray, np.ndarray]]) -> list[Matches]:
+        """Pairs of checked images: the first images' features are extracted while the
+        second images' are (:func:`a2pm.parallel.both`, each on half of torch's threads),
+        then each pair's are matched.  Measured on 2 vCPUs, four 640 x 490 crops: XFeat
+        0.43 -> 0.29 s, ALIKED 3.27 -> 2.31 s against one after the other on both threads
+        (the convolutions and keypoint sampling of one image do not keep two cores busy)."""
+        feats0, feats1 = both(lambda: [self.features(a) for a, _ in pairs],
+                              lambda: [self.features(b) for _, b in pairs])
+        with torch.inference_mode():
+            return [self.match_features(f0, f1).inside(a.shape, b.shape)
+                    for (a, b), f0, f1 in zip(pairs, feats0, feats1)]
 
     def features(self, image: np.ndarray) -> dict:
         """``extract(image)``, from the cache when it holds this image's features (an image
@@ -173,8 +184,12 @@ class PointMatcher:
         raise NotImplementedError
 
     def match_batch(self, pairs: Sequence[tuple[np.ndarray, np.ndarray]]) -> list[Matches]:
-        """Match several pairs; adapters that accept batches override this."""
-        return [self.match(a, b) for a, b in pairs]
+        """Match several pairs (with per-image features, the two sides' features extracted
+        at once, :meth:`_match_per_image`); adapters that accept batches override this."""
+        if not self.per_image_features:
+            return [self.match(a, b) for a, b in pairs]
+        return self._match_per_image([(check_image(a, "image0"), check_image(b, "image1"))
+                                      for a, b in pairs])
 
     def _match(self, image0: np.ndarray, image1: np.ndarray) -> Matches:
         raise NotImplementedError

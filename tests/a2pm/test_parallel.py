@@ -1,6 +1,7 @@
 """The two images of a pair prepared at once (a2pm.parallel): both jobs run together on
 half the torch threads each, errors come back, the caller's threads are restored, and a
-cached match prepares both images concurrently to the same segmentations."""
+cached match prepares both images concurrently to the same segmentations, and a matcher
+with per-image features extracts the two sides of its pairs at once."""
 
 import json
 import threading
@@ -83,3 +84,44 @@ def test_a_cached_match_prepares_both_images_at_once_to_the_same_areas(tmp_path,
         alone = seg.segment(image)
         assert hit and np.array_equal(cached.boxes, alone.boxes)
         assert np.allclose(cached.scores, alone.scores, atol=1e-4)
+
+
+def test_a_per_image_matcher_extracts_the_two_sides_of_its_pairs_at_once(data_dir, two_threads,
+                                                                        monkeypatch):
+    from a2pm.point_matchers import get_matcher
+
+    root = data_dir / "rgbd"
+    row = json.loads((root / "pairs.jsonl").read_text().splitlines()[0])
+    a, b = read_image(root / row["image0"]), read_image(root / row["image1"])
+    pairs = [(a[:320, :400], b[:320, :400]), (a[100:, 200:], b[120:, 180:])]
+    pm = get_matcher("xfeat_lighterglue", {"max_keypoints": 512})
+    seen, meet = [], threading.Barrier(2, timeout=60)  # broken unless both sides run together
+    extract = pm.extract
+
+    def recorded(image):
+        if not seen:
+            meet.wait()
+        seen.append((threading.current_thread().name, torch.get_num_threads(), image.shape))
+        return extract(image)
+
+    monkeypatch.setattr(pm, "extract", recorded)
+    together = pm.match_batch(pairs)
+    assert len(seen) == 4 and {n for n, _, _ in seen} == {"MainThread", "a2pm-image1"}
+    assert {t for _, t, _ in seen} == {1}
+    firsts = sorted(s for n, _, s in seen if n == "MainThread")
+    assert firsts == sorted(p[0].shape for p in pairs)  # the caller's thread: the first images
+    single = pm.match(*pairs[1])
+    monkeypatch.setenv("A2PM_PARALLEL_IMAGES", "0")
+    seen.append("sequential")  # the barrier is not waited on again
+    alone = pm.match_batch(pairs)
+    # the same matches as one side after the other on both threads; confidences within
+    # float rounding (a descriptor's sums add up in another order on one thread)
+    for x, y in zip(together, alone):
+        assert len(x) > 20 and np.array_equal(x.points0, y.points0)
+        assert np.array_equal(x.points1, y.points1)
+        assert np.allclose(x.confidence, y.confidence, atol=1e-3)
+    assert np.array_equal(single.points1, together[1].points1)
+    # the matches lie in each image's own frame: inside the crops they were given
+    for (c0, c1), m in zip(pairs, together):
+        assert (m.points0 < [c0.shape[1], c0.shape[0]]).all()
+        assert (m.points1 < [c1.shape[1], c1.shape[0]]).all()
