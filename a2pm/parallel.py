@@ -1,12 +1,13 @@
 """Two independent jobs at once in one process, each on its share of torch's threads.
 
 The two images of a never-seen pair need the same per-image work (segmentation, DMESA's
-descriptor maps), and each image's work is many small tensor ops (the SAM decoder runs
-hundreds of ops a prompt batch). torch's intra-op threads split each op and meet at a
-barrier after it; on the reference machine (2 vCPUs of a VM) 2 torch threads were no
-faster than 1 on the SAM decoder and XFeat* (issue 13's note), while one image per
-thread with 1 torch thread each kept both cores busy: two segmentations took 7.7-8.7 s
-at once against 9.4-14.0 s one after the other.
+descriptor maps; a point matcher's features of the two images or of their area crops,
+:meth:`a2pm.point_matchers.base.PointMatcher._match_per_image`), and each image's work
+is many small tensor ops (the SAM decoder runs hundreds of ops a prompt batch). torch's
+intra-op threads split each op and meet at a barrier after it; on the reference machine
+(2 vCPUs of a VM) 2 torch threads were no faster than 1 on the SAM decoder and XFeat*
+(issue 13's note), while one image per thread with 1 torch thread each kept both cores
+busy: two segmentations took 7.7-8.7 s at once against 9.4-14.0 s one after the other.
 
 :func:`both` runs two callables at once, each with ``torch.get_num_threads() // 2``
 threads (at least 1), and returns their results in order; with one torch thread, or
