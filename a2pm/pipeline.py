@@ -92,10 +92,10 @@ class Pipeline:
     default_conf = {
         # choice (issue 11): the best measured combination over the dev pose sets at <= 3 s a
         # warm 640x480 pair on 2 CPU cores (docs/results.md, "Which combination is best"):
-        # ALIKED+LightGlue alone, AUC@10 mean 76.9 over indoor / kitti00 / rgbd against 76.3
-        # for DMESA + ALIKED+LightGlue (1.6-2.1 s, 1.7x plain's 0.9-1.2 s since issue 13's speed-ups;
-        # +7 on temple, -1.1 on kitti00) and 73.5 for DMESA + XFeat+LighterGlue.  area="dmesa" /
-        # "mesa" on request.
+        # ALIKED+LightGlue alone, AUC@10 mean 76.9 over indoor / kitti00 / rgbd against 76.2
+        # for DMESA + ALIKED+LightGlue (1.8-2.2 s, 1.7-1.9x plain's 0.9-1.2 s since issue 13's
+        # speed-ups; +7.5 on temple, -1.2 on kitti00) and 73.4 for DMESA + XFeat+LighterGlue.
+        # area="dmesa" / "mesa" on request.
         "area": "none",
         "matcher": "aliked_lightglue",
         "segmenter": "mobilesam",  # SPEC 8: the only segmenter whose weights a package ships
