@@ -17,6 +17,11 @@ reordered, gets the same masks with far less work:
   contiguous numbers (torch's softmax kernel is 6x slower on rows of 7, and
   reducing over 7 numbers at a time was 8-23 % of the decoder), and the two
   transposed convolutions run as channel-last matrix products (no layout copies).
+- The first transposed convolution of the masks never multiplies a prompt's
+  ``(N, 256)`` image tokens: they are two LayerNorms of the shared image tokens
+  plus two rank-56 updates, so their product with the convolution is the image's
+  own product (once per image), row-scaled, plus a rank-115 product per prompt
+  (:class:`PromptTokens`; 2.5 of 1.1 GFLOP a batch of 16 prompts at 640x480).
 - Masks can be decoded at a coarser stride than the stock 4 px of the encoder
   input: the last (stride 8) or both (stride 16) 2x2 transposed convolutions are
   then applied with their kernels averaged over the skipped sub-pixels.  (Pooling
@@ -35,7 +40,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-__all__ = ["FastMaskDecoder", "DecoderContext"]
+__all__ = ["FastMaskDecoder", "DecoderContext", "PromptTokens"]
 
 
 @dataclass(frozen=True)
@@ -49,6 +54,36 @@ class DecoderContext:
     q1: torch.Tensor        # (N, 128) block-0 image->token queries (pre-scaled)
     grid: tuple[int, int]   # (h, w) token grid
     input_side: float       # longer side of the encoder input, in its pixels
+    up: torch.Tensor | None = None  # (N, K) the image tokens' part of the masks' first layer
+
+
+@dataclass(frozen=True)
+class PromptTokens:
+    """A batch of prompts' image tokens after the two-way transformer, as factors.
+
+    Block ``i`` (0, 1) adds the rank-56 update ``attn_i @ update_i`` to its input
+    and normalises the sum (LayerNorm: ``mean_i``, ``rstd_i`` per token); block 0's
+    input is the image's tokens, shared.  :meth:`FastMaskDecoder.masks` needs no
+    more; index it (``tokens[rows]``) to keep some prompts.
+    """
+
+    attn0: torch.Tensor     # (B, N, 56)
+    update0: torch.Tensor   # (B, 56, C)
+    mean0: torch.Tensor     # (B, N, 1)
+    rstd0: torch.Tensor     # (B, N, 1)
+    attn1: torch.Tensor
+    update1: torch.Tensor
+    mean1: torch.Tensor
+    rstd1: torch.Tensor
+    up: torch.Tensor        # DecoderContext.up, shared
+
+    def __len__(self) -> int:
+        return self.attn0.shape[0]
+
+    def __getitem__(self, rows) -> "PromptTokens":
+        f = {name: getattr(self, name)[rows] for name in
+             ("attn0", "update0", "mean0", "rstd0", "attn1", "update1", "mean1", "rstd1")}
+        return PromptTokens(**f, up=self.up)
 
 
 # the prompt tokens are [IoU, mask 0..3, point, padding]; of the transformer's outputs
@@ -90,7 +125,9 @@ class FastMaskDecoder:
         if len(self.tr.layers) != 2:
             raise ValueError("expected SAM's two-block two-way transformer")
         self.mask_stride = mask_stride
-        self._upscale = self._build_upscale(factor)
+        with torch.no_grad():
+            self._upscale = self._build_upscale(factor)
+            self._folded = self._fold_norms()
 
     # ---------------------------------------------------------------- helpers
     def _build_upscale(self, factor: int):
@@ -117,15 +154,46 @@ class FastMaskDecoder:
             "s1": s1, "s2": s2,
         }
 
-    def masks(self, keys: torch.Tensor, hyper: torch.Tensor, grid: tuple[int, int],
-              ) -> torch.Tensor:
-        """Mask logits (B, 3, h*s, w*s) from image tokens (B, N, 256) and hypernetwork
-        outputs (B, 3, 32) of :meth:`decode_tokens` (any subset of its prompts);
-        s = 4, 2 or 1 cells per token for stride 4, 8, 16."""
+    def _fold_norms(self) -> dict:
+        """The masks' first layer with the scales and shifts of the two blocks' last
+        LayerNorms folded in (see :meth:`_first_layer`)."""
+        n0, n1 = self.tr.layers[0].norm4, self.tr.layers[1].norm4
+        w = n1.weight[:, None] * self._upscale["w1"]                       # (C, K)
+        return {"w": w, "w_src": n0.weight[:, None] * w,
+                "rows": torch.stack([n0.weight @ w, n0.bias @ w, w.sum(0)]),  # (3, K)
+                "bias": n1.bias @ self._upscale["w1"] + self._upscale["b1"]}
+
+    def _first_layer(self, t: PromptTokens) -> torch.Tensor:
+        """``keys @ w1 + b1`` (B*N, K) of the first transposed convolution, from factors.
+
+        ``keys = r1 (x1 - m1) g1 + b1`` with ``x1 = keys0 + A1 U1`` and ``keys0 = r0 (x0 - m0)
+        g0 + b0``, ``x0 = src + A0 U0``; so ``keys @ w1`` is ``r0 r1 (src g0 g1 w1)`` (the
+        image's, :meth:`prepare`) plus one rank-115 product: ``[r0 r1 A0, r1 A1, -r0 r1 m0,
+        r1, -r1 m1] @ [U0 g0 g1 w1, U1 g1 w1, g0 g1 w1, b0 g1 w1, 1 g1 w1]``.
+        """
+        f = self._folded
+        r1 = t.rstd1
+        r01 = r1 * t.rstd0
+        left = torch.cat([t.attn0 * r01, t.attn1 * r1, -r01 * t.mean0, r1, -r1 * t.mean1], dim=2)
+        right = torch.cat([torch.matmul(t.update0, f["w_src"]), torch.matmul(t.update1, f["w"]),
+                           f["rows"].expand(len(t), -1, -1)], dim=1)
+        y = torch.baddbmm(f["bias"], left, right).addcmul_(r01, t.up)        # (B, N, K)
+        return y.view(-1, y.shape[-1])
+
+    def masks(self, tokens: PromptTokens | torch.Tensor, hyper: torch.Tensor,
+              grid: tuple[int, int]) -> torch.Tensor:
+        """Mask logits (B, 3, h*s, w*s) from the prompts' image tokens (:class:`PromptTokens`,
+        or a ``(B, N, 256)`` tensor) and hypernetwork outputs (B, 3, 32) of
+        :meth:`decode_tokens` (any subset of its prompts); s = 4, 2 or 1 cells per token
+        for stride 4, 8, 16."""
         u = self._upscale
-        B, N, _ = keys.shape
         s1, s2 = u["s1"], u["s2"]
-        y = torch.addmm(u["b1"], keys.reshape(B * N, -1), u["w1"])          # (BN, s1*s1*64)
+        if isinstance(tokens, PromptTokens):
+            B, N = tokens.attn0.shape[:2]
+            y = self._first_layer(tokens)                                   # (BN, s1*s1*64)
+        else:
+            B, N, _ = tokens.shape
+            y = torch.addmm(u["b1"], tokens.reshape(B * N, -1), u["w1"])
         y = y.view(B * N * s1 * s1, -1)
         y = F.gelu(F.layer_norm(y, (y.shape[1],), u["ln_w"], u["ln_b"], u["ln_eps"]))
         z = F.gelu(torch.addmm(u["b2"], y, u["w2"]))                        # (BN s1^2, s2^2*32)
@@ -160,9 +228,10 @@ class FastMaskDecoder:
         v1 = _heads(a.v_proj(src), nh)
         b = blk.cross_attn_image_to_token
         q1 = _heads(b.q_proj(src + pe), b.num_heads) / math.sqrt(b.internal_dim // b.num_heads)
-        return DecoderContext(src=src.contiguous(), pe=pe.contiguous(), k1=k1.contiguous(),
+        src = src.contiguous()
+        return DecoderContext(src=src, pe=pe.contiguous(), k1=k1.contiguous(),
                               v1=v1.contiguous(), q1=_merge_heads(q1).contiguous(), grid=(h, w),
-                              input_side=float(input_side))
+                              input_side=float(input_side), up=src @ self._folded["w_src"])
 
     # ---------------------------------------------------------------- per prompt
     def _tokens(self, ctx: DecoderContext, points: torch.Tensor) -> torch.Tensor:
@@ -195,9 +264,10 @@ class FastMaskDecoder:
 
     @staticmethod
     def _image_to_token(a, img_q: torch.Tensor | None, keys_pe: torch.Tensor | None,
-                        tok_k: torch.Tensor, tok_v: torch.Tensor, residual: torch.Tensor,
-                        ) -> torch.Tensor:
-        """``residual`` plus the attention of image tokens to the prompt tokens (B, N, C).
+                        tok_k: torch.Tensor, tok_v: torch.Tensor,
+                        ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The attention of image tokens to the prompt tokens as a rank-(heads*T) update
+        ``attn @ update``, ``(B, N, heads*T)`` by ``(B, heads*T, C)``.
 
         ``img_q`` (nh, N, d), pre-projected and scaled, when the image side is shared;
         else ``keys_pe`` (B, N, C) with the query projection folded into the tokens.
@@ -223,7 +293,14 @@ class FastMaskDecoder:
         # each head's attention sums to 1 over its T tokens: the output bias, split
         # over the heads, rides along in the rank-(nh*T) update
         u = torch.einsum("bhtd,chd->bhtc", vt, wo) + a.out_proj.bias.view(1, 1, 1, C) / nh
-        return torch.baddbmm(residual, attn, u.reshape(B, nh * T, C))
+        return attn, u.reshape(B, nh * T, C)
+
+    @staticmethod
+    def _norm(ln: torch.nn.LayerNorm, x: torch.Tensor, stats: bool):
+        """``ln(x)``, with its per-token mean and 1/std (None unless ``stats``)."""
+        if not stats:
+            return ln(x), None, None
+        return torch.native_layer_norm(x, ln.normalized_shape, ln.weight, ln.bias, ln.eps)
 
     @torch.inference_mode()
     def decode(self, ctx: DecoderContext, points: torch.Tensor,
@@ -234,12 +311,13 @@ class FastMaskDecoder:
         return self.masks(keys, hyper, ctx.grid), iou
 
     @torch.inference_mode()
-    def decode_tokens(self, ctx: DecoderContext, points: torch.Tensor,
-                      ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """The two-way transformer's outputs for point prompts ``(B, 2)``: image tokens
-        ``(B, N, 256)``, the three masks' hypernetwork outputs ``(B, 3, 32)`` and their
-        predicted IoU ``(B, 3)``.  :meth:`masks` turns the first two into mask logits;
-        the IoU needs no mask, so a caller can skip the prompts it would reject."""
+    def decode_tokens(self, ctx: DecoderContext, points: torch.Tensor, dense: bool = False,
+                      ) -> tuple[PromptTokens | torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The two-way transformer's outputs for point prompts ``(B, 2)``: the image
+        tokens (:class:`PromptTokens`, or with ``dense`` a ``(B, N, 256)`` tensor), the
+        three masks' hypernetwork outputs ``(B, 3, 32)`` and their predicted IoU ``(B, 3)``.
+        :meth:`masks` turns the first two into mask logits; the IoU needs no mask, so a
+        caller can skip the prompts it would reject."""
         tr = self.tr
         blk0, blk1 = tr.layers
         tokens = self._tokens(ctx, points)                            # (B, 7, C)
@@ -256,8 +334,10 @@ class FastMaskDecoder:
         o = torch.bmm(att, ctx.v1).view(nh, B, T, -1).transpose(0, 1)           # (B, nh, T, d)
         q = blk0.norm2(q + a.out_proj(_merge_heads(o)))
         q = blk0.norm3(q + blk0.mlp(q))
-        keys = blk0.norm4(self._image_to_token(blk0.cross_attn_image_to_token, ctx.q1, None,
-                                               q + tokens, q, ctx.src.unsqueeze(0)))  # (B, N, C)
+        attn0, update0 = self._image_to_token(blk0.cross_attn_image_to_token, ctx.q1, None,
+                                              q + tokens, q)
+        keys, mean0, rstd0 = self._norm(blk0.norm4, torch.baddbmm(ctx.src.unsqueeze(0), attn0,
+                                                                  update0), not dense)  # (B, N, C)
         # block 1
         qq = q + tokens
         q = blk1.norm1(q + blk1.self_attn(q=qq, k=qq, v=q))
@@ -265,8 +345,10 @@ class FastMaskDecoder:
         q = blk1.norm2(q + self._token_to_image(blk1.cross_attn_token_to_image, q + tokens,
                                                 kpe, keys))
         q = blk1.norm3(q + blk1.mlp(q))
-        keys = blk1.norm4(self._image_to_token(blk1.cross_attn_image_to_token, None, kpe,
-                                               q + tokens, q, keys))
+        attn1, update1 = self._image_to_token(blk1.cross_attn_image_to_token, None, kpe,
+                                              q + tokens, q)
+        del kpe
+        keys, mean1, rstd1 = self._norm(blk1.norm4, torch.baddbmm(keys, attn1, update1), not dense)
         # final attention of the tokens to the image, for the tokens read after it: the
         # IoU token and mask tokens 1..3 (SAM's multimask outputs; each query attends alone)
         q, tokens = q[:, _READ_TOKENS], tokens[:, _READ_TOKENS]
@@ -276,7 +358,10 @@ class FastMaskDecoder:
         iou = self.dec.iou_prediction_head(q[:, 0])[:, 1:]
         hyper = torch.stack([self.dec.output_hypernetworks_mlps[i](q[:, i])
                              for i in (1, 2, 3)], dim=1)              # (B, 3, 32)
-        return keys, hyper, iou
+        if dense:
+            return keys, hyper, iou
+        return PromptTokens(attn0, update0, mean0, rstd0, attn1, update1, mean1, rstd1,
+                            ctx.up), hyper, iou
 
     @staticmethod
     def points_tensor(points: np.ndarray, device: torch.device) -> torch.Tensor:

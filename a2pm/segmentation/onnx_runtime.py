@@ -233,7 +233,7 @@ class _Decode(torch.nn.Module):
     def forward(self, src, pe, k1, v1, q1, points):
         ctx = DecoderContext(src=src, pe=pe, k1=k1, v1=v1, q1=q1, grid=self.grid,
                              input_side=self.input_side)
-        return self.decoder.decode_tokens(ctx, points)
+        return self.decoder.decode_tokens(ctx, points, dense=True)
 
 
 _CTX = ("src", "pe", "k1", "v1", "q1")

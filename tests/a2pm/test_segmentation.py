@@ -15,7 +15,7 @@ from a2pm.errors import ConfigError, DataError, InputError, ModelError
 from a2pm.image_io import read_image
 from a2pm.segmentation import (Segmentation, box_iou, box_nms, box_recall, component_boxes,
                                get_segmenter)
-from a2pm.segmentation.decoder import FastMaskDecoder
+from a2pm.segmentation.decoder import FastMaskDecoder, PromptTokens
 from a2pm.segmentation.encoder import embedding_shape, encode_tinyvit
 from a2pm.segmentation.generator import coarse_to_fine, point_grid
 from a2pm.segmentation.models import build_sam_vit, load_mobilesam, mobilesam_checkpoint
@@ -163,6 +163,28 @@ def test_masks_of_a_subset_of_prompts_equal_those_of_the_whole_batch():
     assert torch.equal(iou, iou2)
     torch.testing.assert_close(some, masks[rows], atol=1e-5, rtol=1e-5)
     assert not torch.allclose(masks[0], masks[1])  # the prompts do give different masks
+
+
+@pytest.mark.parametrize("stride", [4, 8, 16])
+def test_masks_from_the_factored_tokens_equal_those_from_the_dense_tokens(stride):
+    """The generator's masks come from the block outputs' factors (PromptTokens), never
+    from the (prompts, N, 256) image tokens; both must give the same logits."""
+    sam = load_mobilesam(torch.device("cpu"))
+    torch.manual_seed(2)
+    emb = torch.randn(1, 256, 30, 40)
+    pts = torch.rand(6, 2) * torch.tensor([640.0, 480.0])
+    dec = FastMaskDecoder(sam, mask_stride=stride)
+    with torch.inference_mode():
+        ctx = dec.prepare(emb, 640.0)
+        factored, hyper, iou = dec.decode_tokens(ctx, pts)
+        dense, hyper_d, iou_d = dec.decode_tokens(ctx, pts, dense=True)
+        assert isinstance(factored, PromptTokens) and len(factored) == 6
+        assert dense.shape == (6, 1200, 256)
+        ours, ref = dec.masks(factored, hyper, ctx.grid), dec.masks(dense, hyper_d, ctx.grid)
+    assert torch.equal(iou, iou_d) and torch.equal(hyper, hyper_d)
+    assert ours.shape == ref.shape == (6, 3, 30 * 16 // stride, 40 * 16 // stride)
+    torch.testing.assert_close(ours, ref, atol=1e-3, rtol=1e-4)
+    assert ((ours > 0) == (ref > 0)).float().mean() > 0.999
 
 
 def test_encoder_at_any_size():

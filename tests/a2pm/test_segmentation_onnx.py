@@ -72,7 +72,7 @@ def test_encoder_and_decoder_within_tolerance(runtimes):
     m5, i5 = go.decoder.decode(ctx, pts[16:])
     assert torch.equal(m5, mo[16:]) and torch.equal(i5, io[16:])
     # the graph's token outputs, from which the generator decodes the masks it keeps
-    kt, ht, _ = gt.decoder.decode_tokens(ctx, pts)
+    kt, ht, _ = gt.decoder.decode_tokens(ctx, pts, dense=True)
     ko, ho, _ = go.decoder.decode_tokens(ctx, pts)
     assert ko.shape == kt.shape == (21, 1200, 256) and ho.shape == ht.shape == (21, 3, 32)
     assert float((ko - kt).abs().max()) <= LOGIT_TOL and float((ho - ht).abs().max()) <= LOGIT_TOL
