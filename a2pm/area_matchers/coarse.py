@@ -254,7 +254,8 @@ def _dual_softmax_items_cpu(a: torch.Tensor, b: torch.Tensor, inv_t: float):
 def _item_cpu(a1: torch.Tensor, b1t: torch.Tensor, buf: torch.Tensor, block: int):
     """One item of :func:`_dual_softmax_items_cpu`: ``e = exp(a1 @ b1t)`` in ``block`` rows
     at a time (``buf`` holds one block); with more than one block, the first pass sums the
-    rows and columns and the second recomputes each block for the maxima."""
+    rows and columns and the second recomputes each block for the maxima
+    (:func:`_maxima_in_logs`)."""
     na, nb = a1.shape[0], b1t.shape[1]
     spans = [(r0, min(r0 + block, na)) for r0 in range(0, na, block)]
     rows = a1.new_empty(na)
@@ -264,23 +265,39 @@ def _item_cpu(a1: torch.Tensor, b1t: torch.Tensor, buf: torch.Tensor, block: int
         rows[r0:r1] = e.sum(dim=1)
         cols += e.sum(dim=0)
     rows.clamp_min_(1e-30)
-    cols = cols.clamp_min_(1e-30).rsqrt_()[None, :]
+    cols.clamp_min_(1e-30)
+    if len(spans) > 1:
+        return _maxima_in_logs(a1, b1t, buf, spans, rows, cols)
+    e = buf[:na].mul_(cols.rsqrt_()[None, :])
+    en, here = e.numpy(), np.arange(na)
+    best = en.argmax(axis=1).astype(np.int64, copy=False)
+    val = en[here, best]
+    e.mul_(rows.rsqrt()[:, None])
+    mine = en[here, best]
+    return best, val * val / rows.numpy(), mine >= e.amax(dim=0).numpy()[best]
+
+
+def _maxima_in_logs(a1: torch.Tensor, b1t: torch.Tensor, buf: torch.Tensor, spans: list,
+                    rows: torch.Tensor, cols: torch.Tensor):
+    """The second pass of a blocked item, without exponentials: with ``s = a1 @ b1t`` and
+    the row and column sums ``R``, ``C`` of ``exp(s)``, ``log P_ij = 2 (s_ij - log(C_j)/2 -
+    log(R_i)/2)``, so a row's best column maximises ``s_ij - log(C_j)/2`` and a column's
+    best row maximises that minus ``log(R_i)/2`` (the same maxima as on ``e``, two passes
+    over each block instead of an exponential and two products)."""
+    na, nb = a1.shape[0], b1t.shape[1]
+    half_c = cols.log().mul_(0.5)[None, :]
+    half_r = rows.log().mul_(0.5)
     best = np.empty(na, dtype=np.int64)
-    val = np.empty(na, dtype=buf.numpy().dtype)
-    mine = np.empty(na, dtype=val.dtype)
-    col_max = a1.new_zeros(nb)  # e >= 0
+    mine = np.empty(na, dtype=buf.numpy().dtype)
+    col_max = a1.new_full((nb,), -math.inf)
     for r0, r1 in spans:
-        e = buf[:r1 - r0]
-        if len(spans) > 1:
-            torch.mm(a1[r0:r1], b1t, out=e).exp_()
-        en, here = e.numpy(), np.arange(r1 - r0)
-        e.mul_(cols)
-        best[r0:r1] = arg = en.argmax(axis=1)
-        val[r0:r1] = en[here, arg]
-        e.mul_(rows[r0:r1].rsqrt()[:, None])
-        torch.maximum(col_max, e.amax(dim=0), out=col_max)
-        mine[r0:r1] = en[here, arg]
-    return best, val * val / rows.numpy(), mine >= col_max.numpy()[best]
+        s = torch.mm(a1[r0:r1], b1t, out=buf[:r1 - r0]).sub_(half_c)
+        sn, here = s.numpy(), np.arange(r1 - r0)
+        best[r0:r1] = arg = sn.argmax(axis=1)
+        s.sub_(half_r[r0:r1, None])
+        torch.maximum(col_max, s.amax(dim=0), out=col_max)
+        mine[r0:r1] = sn[here, arg]
+    return best, np.exp(2 * mine), mine >= col_max.numpy()[best]
 
 
 def _first_per_column(best: torch.Tensor, mutual: torch.Tensor) -> torch.Tensor:
