@@ -21,7 +21,7 @@ reordered, gets the same masks with far less work:
   ``(N, 256)`` image tokens: they are two LayerNorms of the shared image tokens
   plus two rank-56 updates, so their product with the convolution is the image's
   own product (once per image), row-scaled, plus a rank-115 product per prompt
-  (:class:`PromptTokens`; 2.5 of 1.1 GFLOP a batch of 16 prompts at 640x480).
+  (:class:`PromptTokens`; 1.1 instead of 2.5 GFLOP a batch of 16 prompts at 640x480).
 - Masks can be decoded at a coarser stride than the stock 4 px of the encoder
   input: the last (stride 8) or both (stride 16) 2x2 transposed convolutions are
   then applied with their kernels averaged over the skipped sub-pixels.  (Pooling
