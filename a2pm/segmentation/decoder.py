@@ -34,7 +34,7 @@ multimask logits and their predicted IoU, as with ``multimask_output=True``.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import numpy as np
 import torch
@@ -81,9 +81,8 @@ class PromptTokens:
         return self.attn0.shape[0]
 
     def __getitem__(self, rows) -> "PromptTokens":
-        f = {name: getattr(self, name)[rows] for name in
-             ("attn0", "update0", "mean0", "rstd0", "attn1", "update1", "mean1", "rstd1")}
-        return PromptTokens(**f, up=self.up)
+        return PromptTokens(**{f.name: getattr(self, f.name)[rows] for f in fields(self)
+                               if f.name != "up"}, up=self.up)
 
 
 # the prompt tokens are [IoU, mask 0..3, point, padding]; of the transformer's outputs
