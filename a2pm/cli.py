@@ -20,10 +20,11 @@ __all__ = ["main", "build_parser"]
 
 COMMAND_MODULES = (
     "a2pm.eval.cli",
-    "a2pm.eval.bench_match",
+    "a2pm.bench.cli",  # a2pm bench match, segment, pairs (the library's benchmarks)
     "a2pm.segmentation.cli",
-    "a2pm.sfm.cli",  # a2pm match-pairs, a2pm sfm, a2pm bench pairs
-    "service.cli",  # a2pm serve, a2pm bench service (the FastAPI app lives outside the library)
+    "a2pm.sfm.cli",  # a2pm match-pairs, a2pm sfm
+    "service.cli",  # a2pm serve (the FastAPI app lives outside the library)
+    "service.bench.cli",  # a2pm bench service, overload, soak (the service's benchmarks)
 )
 
 

@@ -1,11 +1,10 @@
-"""Command line: ``a2pm bench segment`` and ``a2pm areas IMAGE --viz out.png``."""
+"""Command line: ``a2pm areas IMAGE --viz out.png`` (``a2pm bench segment``: a2pm.bench.cli)."""
 
 from __future__ import annotations
 
 import argparse
 import json
 import logging
-import sys
 import time
 from pathlib import Path
 
@@ -31,19 +30,6 @@ def _setting(text: str) -> tuple[str, object]:
 
 
 def register(commands, bench) -> None:
-    p = bench.add_parser("segment", help="segmentation speed and box recall against the stock "
-                                         "MobileSAM mask generator")
-    p.add_argument("--data", required=True, help="data folder (pairs.jsonl, or a folder of images)")
-    p.add_argument("--json", metavar="OUT", help="write the figures as JSON")
-    p.add_argument("--limit", type=int, metavar="N", help="only the first N images")
-    p.add_argument("--reference-cache", metavar="PATH",
-                   help="JSON file keeping the stock generator's boxes and timings between runs")
-    p.add_argument("--no-table", action="store_true", help="skip the table of other settings")
-    p.add_argument("--set", dest="settings", action="append", type=_setting, default=[],
-                   metavar="KEY=VALUE", help="change a setting of ours (repeatable)")
-    p.add_argument("--device", default="auto", help="auto, cpu or cuda[:N]")
-    p.set_defaults(func=_bench_segment)
-
     a = commands.add_parser("areas", help="segment an image and build its area graph")
     a.add_argument("image", help="image file")
     a.add_argument("--viz", metavar="OUT.png", help="draw the graph's boxes, coloured by level")
@@ -58,23 +44,6 @@ def register(commands, bench) -> None:
                         "when DIR is left out: $A2PM_CACHE_DIR or ~/.cache/a2pm)")
     a.add_argument("--device", default="auto", help="auto, cpu or cuda[:N]")
     a.set_defaults(func=_areas)
-
-
-def _bench_segment(args) -> int:
-    from .bench import format_report, run_segment_bench
-
-    def progress(msg):
-        print(msg, file=sys.stderr, flush=True)
-
-    report = run_segment_bench(args.data, limit=args.limit, reference_cache=args.reference_cache,
-                               table=not args.no_table, device=args.device,
-                               conf=dict(args.settings) or None, progress=progress)
-    print(format_report(report))
-    if args.json:
-        out = Path(args.json)
-        out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_text(json.dumps(report, indent=2))
-    return 0
 
 
 def _areas(args) -> int:

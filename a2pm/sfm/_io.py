@@ -22,10 +22,15 @@ import numpy as np
 from ..errors import ConfigError, InputError
 from ..geometry import check_intrinsics
 
-__all__ = ["atomic_write_text", "atomic_path", "write_pairs_file", "Camera", "read_cameras", "PairRecord",
-           "PairStore", "check_settings"]
+__all__ = ["atomic_write_text", "atomic_path", "write_pairs_file", "Camera", "read_cameras",
+           "read_camera_lines", "PairRecord",
+           "PairStore", "check_settings", "OUTPUTS"]
 
 TMP_PREFIX = ".tmp-"
+
+#: what a2pm writes into OUT_DIR besides settings.json (``--overwrite`` removes these)
+OUTPUTS = ("pairs", "pairs.txt", "database.db", "features.h5", "matches.h5", "model",
+           "summary.json")
 
 
 @contextlib.contextmanager
@@ -85,14 +90,28 @@ def read_cameras(path: str | os.PathLike, images_dir: str | os.PathLike,
     """``cameras.jsonl`` (one JSON object a line: ``image`` relative to the file's folder,
     ``width``, ``height``, ``K``, optionally ``R`` and ``t``), keyed by the image names of
     ``images_dir`` that it covers.  A malformed line raises with its line number."""
+    by_image = read_camera_lines(path)
+    root = Path(images_dir).resolve()
+    out: dict[str, Camera] = {}
+    for n in names:
+        cam = by_image.get((root / n).resolve())
+        if cam is not None:
+            out[n] = cam
+    missing = [n for n in names if n not in out]
+    if missing:
+        raise InputError(f"--cameras: {path} has no line for {len(missing)} image(s) of the "
+                         f"folder, e.g. {missing[0]!r}", field="cameras")
+    return out
+
+
+def read_camera_lines(path: str | os.PathLike) -> dict[Path, Camera]:
+    """Every line of a ``cameras.jsonl``, keyed by the resolved path of its image."""
     path = Path(path)
     try:
         lines = path.read_text(encoding="utf-8").splitlines()
     except (OSError, UnicodeDecodeError) as exc:
         raise InputError(f"--cameras: cannot read {path}: {exc}", field="cameras") from None
-    root = Path(images_dir).resolve()
-    by_path = {(root / n).resolve(): n for n in names}
-    out: dict[str, Camera] = {}
+    out: dict[Path, Camera] = {}
     for number, line in enumerate(lines, start=1):
         if not line.strip():
             continue
@@ -114,13 +133,7 @@ def read_cameras(path: str | os.PathLike, images_dir: str | os.PathLike,
             raise InputError(f"{where}: {msg}", field="cameras") from None
         if width < 1 or height < 1:
             raise InputError(f"{where}: width and height must be positive", field="cameras")
-        name = by_path.get(image)
-        if name is not None:
-            out[name] = Camera(width, height, K, R, t)
-    missing = [n for n in names if n not in out]
-    if missing:
-        raise InputError(f"--cameras: {path} has no line for {len(missing)} image(s) of the "
-                         f"folder, e.g. {missing[0]!r}", field="cameras")
+        out[image] = Camera(width, height, K, R, t)
     return out
 
 
@@ -211,7 +224,6 @@ class PairStore:
 def check_settings(out_dir: Path, settings: dict, overwrite: bool) -> None:
     """``OUT_DIR/settings.json`` records what the folder's matches were made with.  A folder
     made with other settings is refused (``--overwrite`` empties it instead)."""
-    from .export import OUTPUTS
     path = out_dir / "settings.json"
     if path.is_file() and not overwrite:
         try:

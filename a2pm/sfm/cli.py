@@ -1,4 +1,4 @@
-"""``a2pm match-pairs``, ``a2pm sfm`` and ``a2pm bench pairs``."""
+"""``a2pm match-pairs`` and ``a2pm sfm`` (``a2pm bench pairs``: a2pm.bench.cli)."""
 
 from __future__ import annotations
 
@@ -80,20 +80,6 @@ def _sfm(args) -> int:
     return 0
 
 
-def _bench(args) -> int:
-    from .bench import bench_pairs
-    out = bench_pairs(args.images, matcher=args.matcher, area=args.area, size=args.size,
-                      max_keypoints=args.max_keypoints, limit=args.limit, device=args.device)
-    text = json.dumps(out, indent=1)
-    if args.json:
-        from pathlib import Path
-
-        from ._io import atomic_write_text
-        atomic_write_text(Path(args.json), text + "\n")
-    print(text)
-    return 0
-
-
 def register(commands, bench) -> None:
     from .run import default_conf
     p = commands.add_parser("match-pairs", help="match a pair list; COLMAP database and hloc files")
@@ -102,14 +88,3 @@ def register(commands, bench) -> None:
     p = commands.add_parser("sfm", help="match-pairs, then pycolmap's incremental mapping")
     _common(p, default_conf)
     p.set_defaults(func=_sfm)
-    p = bench.add_parser("pairs", help="pairs/s of exhaustive matching with and without "
-                                       "the per-image feature cache")
-    p.add_argument("--images", required=True, metavar="DIR")
-    p.add_argument("--matcher", help=f"default {default_conf['matcher']} (a2pm sfm's)")
-    p.add_argument("--area", default="none")
-    p.add_argument("--size", type=int, help=f"default {default_conf['size']}")
-    p.add_argument("--max-keypoints", type=int, help="default a2pm sfm's")
-    p.add_argument("--limit", type=int, help="the first N images only")
-    p.add_argument("--device", default="auto")
-    p.add_argument("--json", help="also write the result here")
-    p.set_defaults(func=_bench)

@@ -8,15 +8,11 @@ from pathlib import Path
 from typing import Mapping, Sequence
 
 from . import merge as merge_step
-from ._io import Camera, PairStore, write_pairs_file
+from ._io import OUTPUTS, Camera, PairStore, write_pairs_file
 from .colmap import write_database
 from .h5 import write_features, write_matches
 
-__all__ = ["OUTPUTS", "main"]
-
-#: what a2pm writes into OUT_DIR besides settings.json (``--overwrite`` removes these)
-OUTPUTS = ("pairs", "pairs.txt", "database.db", "features.h5", "matches.h5", "model",
-           "summary.json")
+__all__ = ["OUTPUTS", "main"]  # OUTPUTS: defined in ._io (check_settings clears them)
 
 
 def main(conf: Mapping | None, out_dir: str | os.PathLike, pairs: Sequence[tuple[str, str]],

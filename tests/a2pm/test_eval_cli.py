@@ -199,7 +199,7 @@ def test_results_page_with_saved_runs_and_the_comparison(data_dir, tmp_path, cap
 
 def test_bench_match_mesa_reports_mesa_against_dmesa_pruning_cold_pair_and_budget(data_dir,
                                                                                 tmp_path):
-    from a2pm.eval.bench_match import bench_match
+    from a2pm.bench.match import bench_match
     sub = subset(data_dir, "rgbd", ["rgbd_4_5"], tmp_path / "rgbd")
     out = bench_match(str(sub), matcher="xfeat_lighterglue", area="mesa", size=320, cold=True)
     # a never-seen pair pays both segmentations (cached in the warm runs)

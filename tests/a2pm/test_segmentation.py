@@ -511,9 +511,9 @@ def test_areas_of_a_blank_image_is_just_the_root(tmp_path):
 
 
 def test_bench_reports_the_json_keys(tmp_path, rgbd):
-    from a2pm.segmentation.bench import (find_images, frame_image, reference_key,
-                                         run_segment_bench)
-    from a2pm.segmentation.reference import ReferenceCache
+    from a2pm.bench.segment import (find_images, frame_image, reference_key,
+                                    run_segment_bench)
+    from a2pm.bench.segment_reference import ReferenceCache
 
     assert len(find_images(DATA / "rgbd")) == 5
     with pytest.raises(DataError):

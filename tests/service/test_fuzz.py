@@ -2,7 +2,7 @@
 
 The ``options`` JSON is drawn from the MatchOptions schema in ``openapi.json`` (each key
 omitted, valid, or of a wrong type / out of range; unknown keys; garbage text), the images
-from real ones, corrupted (:mod:`service.faults`: cut short, flipped bytes, wrong magic,
+from real ones, corrupted (:mod:`service.bench.faults`: cut short, flipped bytes, wrong magic,
 huge declared sizes in PNG / JPEG / WebP / TIFF / GIF / BMP headers, multi-frame TIFF / GIF,
 CMYK and 16-bit files, EXIF orientations 1-8, thin images).  Valid values of the costly
 knobs are drawn cheap (area ``none``, small sizes, the fast matchers, a long timeout):
@@ -18,7 +18,7 @@ import httpx
 import pytest
 from hypothesis import HealthCheck, given, settings, strategies as st
 
-from service import faults
+from service.bench import faults
 from service.openapi import OPENAPI_PATH
 from service_helpers import CHEAP, http_fixture, server_fixture
 

@@ -13,7 +13,7 @@ import httpx
 import numpy as np
 import pytest
 
-from service.faults import bad_options, thin_images
+from service.bench.faults import bad_options, thin_images
 from service.openapi import OPENAPI_PATH
 from service_helpers import CHEAP, http_fixture, png, server_fixture
 

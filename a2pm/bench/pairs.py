@@ -16,7 +16,7 @@ from pathlib import Path
 
 from ..cache import Cache
 from ..image_io import read_image
-from .pairs import exhaustive_pairs, list_images
+from ..sfm.pairs import exhaustive_pairs, list_images
 
 __all__ = ["bench_pairs"]
 
@@ -26,7 +26,7 @@ def bench_pairs(images_dir: str, matcher: str | None = None, area: str = "none",
                 limit: int | None = None, device="auto") -> dict:
     """Matcher, size and keypoints default to ``a2pm sfm``'s (:data:`a2pm.sfm.default_conf`)."""
     from ..pipeline import Pipeline
-    from .run import resolve_conf
+    from ..sfm.run import resolve_conf
 
     conf = resolve_conf(None, matcher=matcher, size=size)
     matcher_conf = dict(conf["matcher_conf"])

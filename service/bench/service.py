@@ -37,7 +37,7 @@ __all__ = ["bench_service", "bench_service_ray", "print_report"]
 
 
 def _pairs(data: str | None, n: int) -> list[tuple[Path, Path]]:
-    root = Path(data) if data else Path(__file__).resolve().parents[2] / "shared" / "data" / "rgbd"
+    root = Path(data) if data else Path(__file__).resolve().parents[3] / "shared" / "data" / "rgbd"
     from a2pm.errors import DataError
     manifest = root / "pairs.jsonl"
     if not manifest.is_file():
@@ -73,7 +73,7 @@ def _measure(server_args: dict, blobs, requests: int) -> dict:
     """Start-up, cold / warm latency and load at concurrency 1, 2, 4 of one served app."""
     import httpx
 
-    from .launch import ServerProcess
+    from ..launch import ServerProcess
     out: dict = {}
     t_start = time.perf_counter()
     with ServerProcess(**server_args) as server:
@@ -92,7 +92,7 @@ def _measure(server_args: dict, blobs, requests: int) -> dict:
 
 
 def _setup(data, area, matcher, size, n_pairs, requests):
-    from .settings import Settings
+    from ..settings import Settings
     defaults = Settings()
     area, matcher, size = area or defaults.area, matcher or defaults.matcher, size or defaults.size
     pairs = _pairs(data, n_pairs)
@@ -108,7 +108,7 @@ def _setup(data, area, matcher, size, n_pairs, requests):
 def bench_service(data: str | None = None, requests: int = 8, workers: int | None = None,
                   area: str | None = None, matcher: str | None = None, size: int | None = None,
                   n_pairs: int = 2) -> dict:
-    from .settings import Settings
+    from ..settings import Settings
 
     workers = workers or Settings().workers
     pairs, blobs, scratch, env, head = _setup(data, area, matcher, size, n_pairs, requests)
@@ -121,7 +121,7 @@ def bench_service(data: str | None = None, requests: int = 8, workers: int | Non
     if workers > 1:  # the same load on a one-worker service (all cores to its one worker)
         import httpx
 
-        from .launch import ServerProcess
+        from ..launch import ServerProcess
         with ServerProcess(workers=1, env=env, log_path=Path(scratch.name) / "server1.log") as one:
             with httpx.Client(base_url=one.url, timeout=600) as http:
                 for i in range(len(blobs)):  # its memory tier warm too
@@ -170,7 +170,7 @@ def bench_service_ray(data: str | None = None, requests: int = 8,
     ``ray_over_embedded`` = Ray's p50 at concurrency 1 with one replica / the pool's
     with one worker (target <= 1.15), ``throughput_c4`` the requests per second at
     concurrency 4 by replicas, ``replicas_scaling`` = the last / the first."""
-    from .settings import default_workers
+    from ..settings import default_workers
     pairs, blobs, scratch, env, head = _setup(data, area, matcher, size, n_pairs, requests)
     cores = default_workers()
     root = Path(scratch.name)

@@ -27,7 +27,6 @@ saving of the budget is a ratio in one run.
 
 from __future__ import annotations
 
-import argparse
 import tempfile
 import time
 from collections import defaultdict
@@ -35,12 +34,11 @@ from collections import defaultdict
 import numpy as np
 
 from ..cache import Cache
-from ..point_matchers import available_matchers, get_matcher
-from .datasets import find_sets
-from .report import format_table
-from .runner import _load
+from ..eval.datasets import find_sets
+from ..eval.runner import _load
+from ..point_matchers import get_matcher
 
-__all__ = ["register", "bench_match"]
+__all__ = ["bench_match"]
 
 
 def bench_match(data: str, matcher: str = "xfeat_star", area: str = "dmesa", size: int = 640,
@@ -177,81 +175,3 @@ def _mesa_against_dmesa(pipeline, images, repeats: int, mesa_conf: dict) -> dict
             "similarity_pruned": mean_count("mesa", "similarity_pruned"),
             "mesa_areas_per_pair": mean_count("mesa", "matches"),
             "mesa_similarity": pipeline.area_matcher("mesa", mesa_conf or None).conf["similarity"]}
-
-
-def cmd_bench_match(args) -> int:
-    from .cli import write_json_atomic
-    out = bench_match(args.data, args.matcher, args.area, args.size, args.limit, args.device,
-                      max_areas=args.max_areas, mesa_similarity=args.mesa_similarity,
-                      cold=args.cold,
-                      crop_keypoints=getattr(args, "crop_keypoints", "default"))
-    rows = [["matcher call " + out["matcher"], 1000 * out["matcher_seconds_per_pair"],
-             out["matcher_seconds_per_pair"] / out["plain_seconds_per_pair"]],
-            ["plain " + out["matcher"] + " (pipeline, area none)", 1000 * out["plain_seconds_per_pair"], 1.0],
-            [f"{out['area']} + {out['matcher']}", 1000 * out["a2pm_seconds_per_pair"], out["ratio"]]]
-    if "whole_budget_seconds_per_pair" in out:
-        rows.append([f"{out['area']} + {out['matcher']}, crops with the whole keypoint budget",
-                     1000 * out["whole_budget_seconds_per_pair"], out["whole_budget_ratio"]])
-    print(format_table(["method", "ms/pair", "x plain"], rows))
-    print()
-    print(format_table(["stage (A2PM)", "ms/pair"],
-                       [[k, 1000 * v] for k, v in out["stages"].items()]))
-    print(f"\narea matching {1000 * out['area_seconds_per_pair']:.0f} ms/pair "
-          f"(target <= 300), A2PM / plain = {out['ratio']:.2f} (target <= 2), {out['n_pairs']} pairs; "
-          f"area pairs found {out['area_pairs_found_per_pair']:.1f}, point-matched "
-          f"{out['area_pairs_matched_per_pair']:.1f} per pair (max_areas {out['max_areas']})")
-    if "mesa_over_dmesa" in out:
-        print()
-        print(format_table(["area matching alone (warm)", "ms/pair", "x dmesa"], [
-            ["dmesa", 1000 * out["dmesa_area_seconds_per_pair"], 1.0],
-            ["mesa", 1000 * out["mesa_area_seconds_per_pair"], out["mesa_over_dmesa"]],
-            ["mesa without pruning", 1000 * out["mesa_unpruned_area_seconds_per_pair"],
-             out["mesa_unpruned_area_seconds_per_pair"] / out["dmesa_area_seconds_per_pair"]]]))
-        print(f"\nMESA / DMESA = {out['mesa_over_dmesa']:.2f} (target <= 3; paper 4.7); "
-              f"similarity evaluations per pair {out['similarity_evaluations']:.0f} with pruning, "
-              f"{out['similarity_evaluations_unpruned']:.0f} without "
-              f"({out['similarity_pruned']:.0f} answered by pruning); "
-              f"MESA areas per pair {out['mesa_areas_per_pair']:.1f}")
-    if "cold_seconds_per_pair" in out:
-        print(f"\ncold (never-seen pair, empty cache): A2PM {out['cold_seconds_per_pair']:.2f} s, "
-              f"plain {out['cold_plain_seconds_per_pair']:.2f} s per pair, ratio "
-              f"{out['cold_ratio']:.2f}; stages (ms) " + ", ".join(
-                  f"{k} {1000 * v:.0f}" for k, v in out["cold_stages"].items()))
-    if args.json:
-        write_json_atomic(args.json, out)
-    return 0
-
-
-def _count_or_none(text: str):
-    if text.lower() == "none":
-        return None
-    if not text.isdigit() or int(text) < 1:
-        raise argparse.ArgumentTypeError(f"must be a whole number of keypoints >= 1 or 'none', "
-                                         f"got {text!r}")
-    return int(text)
-
-
-def register(commands, bench) -> None:
-    from .cli import positive_int
-    from ..fusion._conf import default_conf as fusion_defaults
-    from ..area_matchers.mesa import SIMILARITIES
-    from .runner import AREA_METHODS
-    p = bench.add_parser("match", help="time plain matching against the A2PM pipeline (warm)")
-    p.add_argument("--data", required=True)
-    p.add_argument("--matcher", default="xfeat_star", choices=available_matchers())
-    p.add_argument("--area", default="dmesa", choices=[a for a in AREA_METHODS if a != "none"])
-    p.add_argument("--size", type=positive_int, default=640)
-    p.add_argument("--limit", type=positive_int, default=None, help="first N pairs only")
-    p.add_argument("--device", default="auto")
-    p.add_argument("--crop-keypoints", type=_count_or_none, default=argparse.SUPPRESS,
-                   metavar="N",
-                   help="keypoints of a full-size area crop of a LightGlue matcher, or 'none' for "
-                        f"its whole budget (default: the fusion's, {fusion_defaults['crop_keypoints']})")
-    p.add_argument("--max-areas", type=positive_int, default=None,
-                   help="area pairs point-matched per image pair (default: the fusion's, 2)")
-    p.add_argument("--mesa-similarity", choices=SIMILARITIES, default=None,
-                   help="with --area mesa: MESA's area similarity (default: image)")
-    p.add_argument("--cold", action="store_true",
-                   help="also time each pair never seen (cache emptied first): cold_seconds_per_pair")
-    p.add_argument("--json", metavar="OUT")
-    p.set_defaults(func=cmd_bench_match)

@@ -10,7 +10,7 @@ and of the 200s.
 
 **soak**: ``a2pm serve`` with ``--workers`` workers on its defaults gets requests at a
 fixed ``--rate`` for ``--minutes``: a mix of good pairs (the service's defaults and
-plain matching) and bad or odd requests from :mod:`service.faults` (broken and
+plain matching) and bad or odd requests from :mod:`service.bench.faults` (broken and
 huge-declared images, bad options, missing images, unknown ids, thin images, which
 are valid).  Every ``--kill-every`` seconds one worker gets SIGKILL, the slots in turn
 (so that every worker is replaced).  Reported: requests by status and by kind, p50 / p95
@@ -38,11 +38,11 @@ __all__ = ["bench_overload", "bench_soak", "process_tree_rss"]
 
 
 def _default_set(data: str | None) -> Path:
-    return Path(data) if data else Path(__file__).resolve().parents[2] / "shared" / "data" / "rgbd"
+    return Path(data) if data else Path(__file__).resolve().parents[3] / "shared" / "data" / "rgbd"
 
 
 def _pair_files(data: str | None, n: int) -> list[tuple[Path, Path]]:
-    from .bench import _pairs
+    from .service import _pairs
     return _pairs(str(_default_set(data)), n)
 
 
@@ -75,7 +75,7 @@ def bench_overload(data: str | None = None, requests: int = 60, workers: int = 1
                    queue_size: int = 16, env: dict | None = None) -> dict:
     import httpx
 
-    from .launch import ServerProcess
+    from ..launch import ServerProcess
     (a, b), = _pair_files(data, 1)
     body, headers = _encoded({"image0": ("a.png", _png_of(a), "image/png"),
                               "image1": ("b.png", _png_of(b), "image/png")},
@@ -193,7 +193,7 @@ def bench_soak(minutes: float = 10.0, rate: float = 0.3, workers: int = 2,
     """See the module docstring; ``rate`` in requests per second, ``good_share`` of them good."""
     import httpx
 
-    from .launch import ServerProcess
+    from ..launch import ServerProcess
     rng = np.random.default_rng(seed)
     good, bad = _requests_catalogue(data, seed)
     bodies = [(t, *_encoded(t["files"], t["data"])) for t in good + bad]

@@ -24,10 +24,10 @@ import torch
 from ..device import resolve_device
 from ..errors import DataError
 from ..image_io import read_image, to_rgb
-from .boxes import box_iou
-from .mobilesam import MobileSamSegmenter
-from .models import load_mobilesam
-from .reference import ReferenceCache, stock_boxes
+from ..segmentation.boxes import box_iou
+from ..segmentation.mobilesam import MobileSamSegmenter
+from ..segmentation.models import load_mobilesam
+from .segment_reference import ReferenceCache, stock_boxes
 
 __all__ = ["find_images", "run_segment_bench", "format_report", "reference_key", "frame_image",
            "VARIANTS", "REFERENCE_GRID"]

@@ -1,0 +1,168 @@
+"""``a2pm bench match``, ``a2pm bench segment`` and ``a2pm bench pairs``: the library's
+benchmarks on the command line (registered through a2pm.cli.COMMAND_MODULES).
+
+The benchmarks themselves (:mod:`.match`, :mod:`.segment`, :mod:`.pairs`) are imported
+only when their command runs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+__all__ = ["register"]
+
+
+def register(commands, bench) -> None:
+    _register_match(bench)
+    _register_segment(bench)
+    _register_pairs(bench)
+
+
+# ------------------------------------------------------------------ a2pm bench match
+
+def cmd_bench_match(args) -> int:
+    from ..eval.cli import write_json_atomic
+    from ..eval.report import format_table
+    from .match import bench_match
+    out = bench_match(args.data, args.matcher, args.area, args.size, args.limit, args.device,
+                      max_areas=args.max_areas, mesa_similarity=args.mesa_similarity,
+                      cold=args.cold,
+                      crop_keypoints=getattr(args, "crop_keypoints", "default"))
+    rows = [["matcher call " + out["matcher"], 1000 * out["matcher_seconds_per_pair"],
+             out["matcher_seconds_per_pair"] / out["plain_seconds_per_pair"]],
+            ["plain " + out["matcher"] + " (pipeline, area none)", 1000 * out["plain_seconds_per_pair"], 1.0],
+            [f"{out['area']} + {out['matcher']}", 1000 * out["a2pm_seconds_per_pair"], out["ratio"]]]
+    if "whole_budget_seconds_per_pair" in out:
+        rows.append([f"{out['area']} + {out['matcher']}, crops with the whole keypoint budget",
+                     1000 * out["whole_budget_seconds_per_pair"], out["whole_budget_ratio"]])
+    print(format_table(["method", "ms/pair", "x plain"], rows))
+    print()
+    print(format_table(["stage (A2PM)", "ms/pair"],
+                       [[k, 1000 * v] for k, v in out["stages"].items()]))
+    print(f"\narea matching {1000 * out['area_seconds_per_pair']:.0f} ms/pair "
+          f"(target <= 300), A2PM / plain = {out['ratio']:.2f} (target <= 2), {out['n_pairs']} pairs; "
+          f"area pairs found {out['area_pairs_found_per_pair']:.1f}, point-matched "
+          f"{out['area_pairs_matched_per_pair']:.1f} per pair (max_areas {out['max_areas']})")
+    if "mesa_over_dmesa" in out:
+        print()
+        print(format_table(["area matching alone (warm)", "ms/pair", "x dmesa"], [
+            ["dmesa", 1000 * out["dmesa_area_seconds_per_pair"], 1.0],
+            ["mesa", 1000 * out["mesa_area_seconds_per_pair"], out["mesa_over_dmesa"]],
+            ["mesa without pruning", 1000 * out["mesa_unpruned_area_seconds_per_pair"],
+             out["mesa_unpruned_area_seconds_per_pair"] / out["dmesa_area_seconds_per_pair"]]]))
+        print(f"\nMESA / DMESA = {out['mesa_over_dmesa']:.2f} (target <= 3; paper 4.7); "
+              f"similarity evaluations per pair {out['similarity_evaluations']:.0f} with pruning, "
+              f"{out['similarity_evaluations_unpruned']:.0f} without "
+              f"({out['similarity_pruned']:.0f} answered by pruning); "
+              f"MESA areas per pair {out['mesa_areas_per_pair']:.1f}")
+    if "cold_seconds_per_pair" in out:
+        print(f"\ncold (never-seen pair, empty cache): A2PM {out['cold_seconds_per_pair']:.2f} s, "
+              f"plain {out['cold_plain_seconds_per_pair']:.2f} s per pair, ratio "
+              f"{out['cold_ratio']:.2f}; stages (ms) " + ", ".join(
+                  f"{k} {1000 * v:.0f}" for k, v in out["cold_stages"].items()))
+    if args.json:
+        write_json_atomic(args.json, out)
+    return 0
+
+
+def _count_or_none(text: str):
+    if text.lower() == "none":
+        return None
+    if not text.isdigit() or int(text) < 1:
+        raise argparse.ArgumentTypeError(f"must be a whole number of keypoints >= 1 or 'none', "
+                                         f"got {text!r}")
+    return int(text)
+
+
+def _register_match(bench) -> None:
+    from ..area_matchers.mesa import SIMILARITIES
+    from ..eval.cli import positive_int
+    from ..eval.runner import AREA_METHODS
+    from ..fusion._conf import default_conf as fusion_defaults
+    from ..point_matchers import available_matchers
+    p = bench.add_parser("match", help="time plain matching against the A2PM pipeline (warm)")
+    p.add_argument("--data", required=True)
+    p.add_argument("--matcher", default="xfeat_star", choices=available_matchers())
+    p.add_argument("--area", default="dmesa", choices=[a for a in AREA_METHODS if a != "none"])
+    p.add_argument("--size", type=positive_int, default=640)
+    p.add_argument("--limit", type=positive_int, default=None, help="first N pairs only")
+    p.add_argument("--device", default="auto")
+    p.add_argument("--crop-keypoints", type=_count_or_none, default=argparse.SUPPRESS,
+                   metavar="N",
+                   help="keypoints of a full-size area crop of a LightGlue matcher, or 'none' for "
+                        f"its whole budget (default: the fusion's, {fusion_defaults['crop_keypoints']})")
+    p.add_argument("--max-areas", type=positive_int, default=None,
+                   help="area pairs point-matched per image pair (default: the fusion's, 2)")
+    p.add_argument("--mesa-similarity", choices=SIMILARITIES, default=None,
+                   help="with --area mesa: MESA's area similarity (default: image)")
+    p.add_argument("--cold", action="store_true",
+                   help="also time each pair never seen (cache emptied first): cold_seconds_per_pair")
+    p.add_argument("--json", metavar="OUT")
+    p.set_defaults(func=cmd_bench_match)
+
+
+# ---------------------------------------------------------------- a2pm bench segment
+
+def _register_segment(bench) -> None:
+    from ..segmentation.cli import _setting
+    p = bench.add_parser("segment", help="segmentation speed and box recall against the stock "
+                                         "MobileSAM mask generator")
+    p.add_argument("--data", required=True, help="data folder (pairs.jsonl, or a folder of images)")
+    p.add_argument("--json", metavar="OUT", help="write the figures as JSON")
+    p.add_argument("--limit", type=int, metavar="N", help="only the first N images")
+    p.add_argument("--reference-cache", metavar="PATH",
+                   help="JSON file keeping the stock generator's boxes and timings between runs")
+    p.add_argument("--no-table", action="store_true", help="skip the table of other settings")
+    p.add_argument("--set", dest="settings", action="append", type=_setting, default=[],
+                   metavar="KEY=VALUE", help="change a setting of ours (repeatable)")
+    p.add_argument("--device", default="auto", help="auto, cpu or cuda[:N]")
+    p.set_defaults(func=_bench_segment)
+
+
+def _bench_segment(args) -> int:
+    from .segment import format_report, run_segment_bench
+
+    def progress(msg):
+        print(msg, file=sys.stderr, flush=True)
+
+    report = run_segment_bench(args.data, limit=args.limit, reference_cache=args.reference_cache,
+                               table=not args.no_table, device=args.device,
+                               conf=dict(args.settings) or None, progress=progress)
+    print(format_report(report))
+    if args.json:
+        out = Path(args.json)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(report, indent=2))
+    return 0
+
+
+# ------------------------------------------------------------------ a2pm bench pairs
+
+def _register_pairs(bench) -> None:
+    from ..sfm.run import default_conf
+    p = bench.add_parser("pairs", help="pairs/s of exhaustive matching with and without "
+                                       "the per-image feature cache")
+    p.add_argument("--images", required=True, metavar="DIR")
+    p.add_argument("--matcher", help=f"default {default_conf['matcher']} (a2pm sfm's)")
+    p.add_argument("--area", default="none")
+    p.add_argument("--size", type=int, help=f"default {default_conf['size']}")
+    p.add_argument("--max-keypoints", type=int, help="default a2pm sfm's")
+    p.add_argument("--limit", type=int, help="the first N images only")
+    p.add_argument("--device", default="auto")
+    p.add_argument("--json", help="also write the result here")
+    p.set_defaults(func=_bench_pairs)
+
+
+def _bench_pairs(args) -> int:
+    from .pairs import bench_pairs
+    out = bench_pairs(args.images, matcher=args.matcher, area=args.area, size=args.size,
+                      max_keypoints=args.max_keypoints, limit=args.limit, device=args.device)
+    text = json.dumps(out, indent=1)
+    if args.json:
+        from ..sfm._io import atomic_write_text
+        atomic_write_text(Path(args.json), text + "\n")
+    print(text)
+    return 0
