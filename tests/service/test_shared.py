@@ -108,19 +108,22 @@ def computing_replica(pids: list[int], within_s: float = 60.0) -> int | None:
 def test_replica_killed_mid_request_fails_only_it(server, http):
     if server.engine != "ray":
         pytest.skip("a killed embedded worker: test_pool.py")
-    # sift on 1920 x 1440 takes seconds on a replica's one thread: the kill lands inside it
-    big = texture(1440, 1920, seed=5)
-    files = {"image0": ("a.png", png(big)),
-             "image1": ("b.png", png(cv2.warpAffine(big, cv2.getRotationMatrix2D(
-                 (960, 720), 2.0, 1.0), (1920, 1440))))}
+    # sift on 1920 x 1440 takes seconds on a replica's one thread: the kill lands inside it.
+    # Each request has its own images: with the same ones the survivor would wait on the
+    # killed replica's cache lease of them (Cache.lease_seconds, 120 s) before computing them
+    def files(seed):
+        big = texture(1440, 1920, seed=seed)
+        return {"image0": ("a.png", png(big)),
+                "image1": ("b.png", png(cv2.warpAffine(big, cv2.getRotationMatrix2D(
+                    (960, 720), 2.0, 1.0), (1920, 1440))))}
     pids = [w["pid"] for w in http.get("/v1/info").json()["workers"] if w["ready"]]
     assert len(pids) == 2
     results = {}
 
-    def slow(name):
-        results[name] = httpx.post(server.url + "/v1/match", files=files,
+    def slow(name, seed):
+        results[name] = httpx.post(server.url + "/v1/match", files=files(seed),
                                    data={"options": json.dumps({"size": 1920})}, timeout=450)
-    threads = [threading.Thread(target=slow, args=(n,)) for n in ("one", "two")]
+    threads = [threading.Thread(target=slow, args=(n, seed)) for n, seed in (("one", 5), ("two", 6))]
     for t in threads:
         t.start()
     victim = computing_replica(pids)
