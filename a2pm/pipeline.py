@@ -86,6 +86,77 @@ class _Timer:
             self.timings[stage] = self.timings.get(stage, 0.0) + time.perf_counter() - t0
 
 
+def _check_area(area: str) -> None:
+    """A ``ConfigError`` unless ``area`` names an area matcher (``"none"`` among them)."""
+    if area not in available_area_matchers():
+        raise ConfigError(f"unknown area method {area!r}; allowed: "
+                          f"{', '.join(available_area_matchers())}", field="area")
+
+
+@dataclass(frozen=True)
+class _MatchOptions:
+    """One match's choices, the pipeline's defaults filled in for those given as None."""
+
+    area: str
+    matcher: str
+    size: int
+    max_matches: int | None
+    estimator: str
+    estimator_threshold: float | None
+
+    def check(self) -> None:
+        """Raise a ``ConfigError`` (or ``check_estimator``'s) for the first bad choice."""
+        check_estimator(self.estimator, self.estimator_threshold)
+        _check_area(self.area)
+        if self.matcher not in available_matchers():
+            raise ConfigError(f"unknown matcher {self.matcher!r}; allowed: "
+                              f"{', '.join(available_matchers())}", field="matcher")
+        size = self.size
+        if not isinstance(size, int) or isinstance(size, bool) or not 32 <= size <= 4096:
+            raise ConfigError(f"size must be a whole number of pixels in 32..4096, got {size!r}",
+                              field="size")
+        max_matches = self.max_matches
+        if max_matches is not None and (not isinstance(max_matches, int) or max_matches < 1):
+            raise ConfigError(f"max_matches must be a positive whole number, got {max_matches!r}",
+                              field="max_matches")
+
+    def settings(self, matcher_conf: Mapping[str, Any]) -> dict[str, Any]:
+        """``MatchResult.settings``: these choices and the point matcher's conf."""
+        return {"area": self.area, "matcher": self.matcher, "size": self.size,
+                "max_matches": self.max_matches, "matcher_conf": dict(matcher_conf),
+                "estimator": self.estimator, "estimator_threshold": self.estimator_threshold}
+
+
+def _checked_intrinsics(K0, K1) -> tuple:
+    """Both intrinsics checked, or ``(None, None)``; a ``ConfigError`` when one is missing."""
+    if (K0 is None) != (K1 is None):
+        raise ConfigError("give both K0 and K1, or neither", field="K1" if K1 is None else "K0")
+    if K0 is None:
+        return None, None
+    return check_intrinsics(K0, "K0"), check_intrinsics(K1, "K1")
+
+
+@dataclass(frozen=True)
+class _PairMatches:
+    """The matching stages' output for one pair, before ``max_matches`` and the pose (the
+    ``MatchResult`` fields of the same names)."""
+
+    matches: Matches
+    areas: tuple = ()
+    fallback_used: bool = False
+    n_area_pairs: int = 0
+    area_pairs: tuple = ()
+    screened_out: tuple = ()
+
+
+def _split_screened(pairs: list, screened) -> tuple[list, list]:
+    """``pairs`` parted, in order, into those the fusion's support screen passed (the
+    indices ``screened``; None: all) and those it dropped."""
+    passed = set(range(len(pairs)) if screened is None else screened)
+    return ([p for i, p in enumerate(pairs) if i in passed],
+            [p for i, p in enumerate(pairs) if i not in passed])
+
+
 class Pipeline:
     """Area-to-point matching with models and caches reused across calls."""
 
@@ -132,9 +203,7 @@ class Pipeline:
 
     def area_matcher(self, name: str, conf: Mapping[str, Any] | None = None):
         """The area matcher ``name`` with ``conf`` (built once, on this pipeline's cache)."""
-        if name not in available_area_matchers():
-            raise ConfigError(f"unknown area method {name!r}; allowed: "
-                              f"{', '.join(available_area_matchers())}", field="area")
+        _check_area(name)
         return self._part("area", name, conf)
 
     def describe(self) -> list[dict]:
@@ -167,9 +236,7 @@ class Pipeline:
         area matcher's per-image products and, for a sparse default matcher, its features at
         the default size.  Returns which were already cached."""
         area = self.conf["area"] if area is None else area
-        if area not in available_area_matchers():
-            raise ConfigError(f"unknown area method {area!r}; allowed: "
-                              f"{', '.join(available_area_matchers())}", field="area")
+        _check_area(area)
         image = check_image(image, "image")
         # the point matcher's per-image features (sparse matchers), at the default size
         hits = self._part("matcher", self.conf["matcher"], None).prepare(
@@ -227,79 +294,85 @@ class Pipeline:
         (LO-RANSAC) for the pose or F; ``estimator_threshold``: its inlier threshold in
         pixels at ``size`` for E, full-image pixels for F (None: the estimator's default,
         :data:`a2pm.geometry.DEFAULT_THRESHOLDS`)."""
-        area = self.conf["area"] if area is None else area
-        estimator = self.conf["estimator"] if estimator is None else estimator
-        check_estimator(estimator, estimator_threshold)
-        matcher_name = self.conf["matcher"] if matcher is None else matcher
-        size = self.conf["size"] if size is None else size
-        if area not in available_area_matchers():
-            raise ConfigError(f"unknown area method {area!r}; allowed: "
-                              f"{', '.join(available_area_matchers())}", field="area")
-        if matcher_name not in available_matchers():
-            raise ConfigError(f"unknown matcher {matcher_name!r}; allowed: "
-                              f"{', '.join(available_matchers())}", field="matcher")
-        if not isinstance(size, int) or isinstance(size, bool) or not 32 <= size <= 4096:
-            raise ConfigError(f"size must be a whole number of pixels in 32..4096, got {size!r}",
-                              field="size")
-        if max_matches is not None and (not isinstance(max_matches, int) or max_matches < 1):
-            raise ConfigError(f"max_matches must be a positive whole number, got {max_matches!r}",
-                              field="max_matches")
-        if (K0 is None) != (K1 is None):
-            raise ConfigError("give both K0 and K1, or neither", field="K1" if K1 is None else "K0")
-        if K0 is not None:
-            K0, K1 = check_intrinsics(K0, "K0"), check_intrinsics(K1, "K1")
+        options = self._options(area, matcher, size, max_matches, estimator, estimator_threshold)
+        K0, K1 = _checked_intrinsics(K0, K1)
         image0, image1 = check_image(image0, "image0"), check_image(image1, "image1")
-        pm = self._part("matcher", matcher_name, matcher_conf)
+        pm = self._part("matcher", options.matcher, matcher_conf)
+        am = None if options.area == "none" else self._part("area", options.area, area_conf)
         timer = _Timer()
         hits: dict[str, bool] = {}
-        records: tuple = ()
-        pairs, dropped = [], []
-        fallback = False
-        n_pairs = 0
-        am = None if area == "none" else self._part("area", area, area_conf)
-        if self.cache.enabled:  # the two images' own products at once (a2pm.parallel)
-            (g0, t0), (g1, t1) = both(
-                lambda: self._per_image(image0, am, pm, size, segmenter, segmenter_conf),
-                lambda: self._per_image(image1, am, pm, size, segmenter, segmenter_conf))
-            for stage in set(t0.timings) | set(t1.timings):  # wall time: they overlapped
-                timer.timings[stage] = max(t0.timings.get(stage, 0.0), t1.timings.get(stage, 0.0))
-        if area == "none":
+        prepared = self._prepare_pair(image0, image1, am, pm, options.size,
+                                      segmenter, segmenter_conf, timer)
+        if options.area == "none":
             with timer("point_matching"):
-                matches = match_whole(pm, image0, image1, size)
+                matches = match_whole(pm, image0, image1, options.size)
+            matched = _PairMatches(matches)
         else:
-            if self.cache.enabled:
-                (graph0, hits["segmentation0"]), (graph1, hits["segmentation1"]) = g0, g1
-            else:
-                graph0, hits["segmentation0"] = self.graph(image0, segmenter, segmenter_conf, timer)
-                graph1, hits["segmentation1"] = self.graph(image1, segmenter, segmenter_conf, timer)
-            with timer("area_matching"):
-                pairs = am.match_areas(image0, image1, graph0, graph1)
-            n_pairs = len(pairs)
-            fusion = self._part("fusion", "gam", {"size": size, "global_size": size,
-                                                  **(fusion_conf or {})})
-            fused: FusionResult = fusion(pm, image0, image1, pairs, timings=timer.timings)
-            matches, records, fallback = fused.matches, fused.areas, fused.fallback_used
-            screened = set(range(len(pairs)) if fused.screened is None else fused.screened)
-            pairs, dropped = ([p for i, p in enumerate(pairs) if i in screened],
-                              [p for i, p in enumerate(pairs) if i not in screened])
-        matches = matches.top(max_matches)
-        pose, F, F_inliers = None, None, None
+            graphs, hits = self._pair_graphs(image0, image1, prepared, segmenter, segmenter_conf,
+                                             timer)
+            matched = self._match_by_areas(pm, am, image0, image1, graphs, options.size,
+                                           fusion_conf, timer)
+        matches = matched.matches.top(options.max_matches)
         with timer("pose"):
-            if K0 is not None:
-                pose = pose_at_size(matches, image0.shape, image1.shape, K0, K1, size,
-                                    estimator, estimator_threshold)
-            else:
-                F, F_inliers = estimate_fundamental(matches.points0, matches.points1,
-                                                    estimator_threshold, estimator=estimator)
-        settings = {"area": area, "matcher": matcher_name, "size": size, "max_matches": max_matches,
-                    "matcher_conf": dict(pm.conf), "estimator": estimator,
-                    "estimator_threshold": estimator_threshold}
-        return MatchResult(matches=matches, areas=tuple(records), pose=pose, F=F,
+            pose, F, F_inliers = _pose_or_fundamental(matches, image0.shape, image1.shape,
+                                                      K0, K1, options)
+        return MatchResult(matches=matches, areas=matched.areas, pose=pose, F=F,
                            F_inliers=None if F is None else np.asarray(F_inliers, dtype=bool),
-                           fallback_used=fallback, n_area_pairs=n_pairs,
-                           area_pairs=tuple(pairs), screened_out=tuple(dropped),
-                           timings=dict(timer.timings),
-                           cache_hits=hits, settings=settings)
+                           fallback_used=matched.fallback_used,
+                           n_area_pairs=matched.n_area_pairs, area_pairs=matched.area_pairs,
+                           screened_out=matched.screened_out, timings=dict(timer.timings),
+                           cache_hits=hits, settings=options.settings(pm.conf))
+
+    def _options(self, area, matcher, size, max_matches, estimator,
+                 estimator_threshold) -> _MatchOptions:
+        """A match's choices, this pipeline's conf for those given as None, checked."""
+        conf = self.conf
+        options = _MatchOptions(area=conf["area"] if area is None else area,
+                                matcher=conf["matcher"] if matcher is None else matcher,
+                                size=conf["size"] if size is None else size,
+                                max_matches=max_matches,
+                                estimator=conf["estimator"] if estimator is None else estimator,
+                                estimator_threshold=estimator_threshold)
+        options.check()
+        return options
+
+    def _prepare_pair(self, image0, image1, am, pm, size: int, segmenter, segmenter_conf,
+                      timer: _Timer):
+        """With a cache, both images' own products computed (or found) at once
+        (a2pm.parallel), their stages' wall times into ``timer``; returns each image's
+        ``(graph, segmentation hit)`` (None without ``am``).  Without a cache, None."""
+        if not self.cache.enabled:
+            return None
+        (g0, t0), (g1, t1) = both(
+            lambda: self._per_image(image0, am, pm, size, segmenter, segmenter_conf),
+            lambda: self._per_image(image1, am, pm, size, segmenter, segmenter_conf))
+        for stage in set(t0.timings) | set(t1.timings):  # wall time: they overlapped
+            timer.timings[stage] = max(t0.timings.get(stage, 0.0), t1.timings.get(stage, 0.0))
+        return g0, g1
+
+    def _pair_graphs(self, image0, image1, prepared, segmenter, segmenter_conf, timer: _Timer):
+        """Both area graphs, from ``_prepare_pair`` or, without, built now one image after
+        the other (timed in ``timer``), and the cache hits of their segmentations."""
+        if prepared is None:
+            prepared = (self.graph(image0, segmenter, segmenter_conf, timer),
+                        self.graph(image1, segmenter, segmenter_conf, timer))
+        (graph0, hit0), (graph1, hit1) = prepared
+        return (graph0, graph1), {"segmentation0": hit0, "segmentation1": hit1}
+
+    def _match_by_areas(self, pm, am, image0, image1, graphs, size: int,
+                        fusion_conf: Mapping[str, Any] | None, timer: _Timer) -> _PairMatches:
+        """The area stage (``am``'s pairs of the two graphs) and the point / fusion stage
+        (:class:`a2pm.fusion.AreaFusion` with ``pm``), the stages timed in ``timer``."""
+        with timer("area_matching"):
+            pairs = am.match_areas(image0, image1, *graphs)
+        n_pairs = len(pairs)
+        fusion = self._part("fusion", "gam", {"size": size, "global_size": size,
+                                              **(fusion_conf or {})})
+        fused: FusionResult = fusion(pm, image0, image1, pairs, timings=timer.timings)
+        passed, dropped = _split_screened(pairs, fused.screened)
+        return _PairMatches(matches=fused.matches, areas=tuple(fused.areas),
+                            fallback_used=fused.fallback_used, n_area_pairs=n_pairs,
+                            area_pairs=tuple(passed), screened_out=tuple(dropped))
 
 
 def match_whole(pm, image0: np.ndarray, image1: np.ndarray, size: int) -> Matches:
@@ -319,6 +392,16 @@ def pose_at_size(matches: Matches, shape0, shape1, K0, K1, size: int, estimator:
     p1 = (matches.points1 + 0.5) * s1 - 0.5
     return estimate_pose(p0, p1, scale_intrinsics(K0, s0), scale_intrinsics(K1, s1),
                          threshold_px, estimator=estimator)
+
+
+def _pose_or_fundamental(matches: Matches, shape0, shape1, K0, K1, options: _MatchOptions):
+    """``(pose, None, None)`` when K0 and K1 are given, else ``(None, F, F's inlier mask)``."""
+    if K0 is not None:
+        return pose_at_size(matches, shape0, shape1, K0, K1, options.size,
+                            options.estimator, options.estimator_threshold), None, None
+    F, F_inliers = estimate_fundamental(matches.points0, matches.points1,
+                                        options.estimator_threshold, estimator=options.estimator)
+    return None, F, F_inliers
 
 
 def match(image0: np.ndarray, image1: np.ndarray, area: str = "dmesa", matcher: str = "xfeat_star",
