@@ -202,7 +202,14 @@ def render_results_page(results: list[dict], command: str, not_run: list[str] = 
             lines += ["By source:", "", by_source, ""]
         lines += ["<details><summary>Per-pair errors</summary>", "", _per_pair_table(rs), "",
                   "</details>", ""]
+    lines += [DOC_LINKS]
     return "\n".join(lines)
+
+
+#: the page's last line: the docs it belongs with (the page is regenerated, so it writes it)
+DOC_LINKS = ("[README](../README.md) (which defaults, and why) · [performance.md](performance.md) "
+             "(how these figures are measured, and the speed record) · [sfm.md](sfm.md) · "
+             "[deploy.md](deploy.md)")
 
 
 def write_results_page(path: str | Path, results: list[dict], command: str,
