@@ -204,7 +204,7 @@ def test_resume_after_a_killed_run(fountain, tmp_path):
     pf = pairs_file(tmp_path / "p.txt", exhaustive_pairs([f"{i:04d}.jpg" for i in range(6, 10)]))
     out = tmp_path / "out"
     args = ["match-pairs", "--images", fountain / "images", "--pairs", pf, "--out", out,
-            "--size", 320, "--no-progress"]
+            "--matcher", "sift", "--size", 320, "--no-progress"]
     env = {**os.environ, "OMP_WAIT_POLICY": "PASSIVE", "A2PM_CACHE_DIR": str(tmp_path / "c")}
     proc = subprocess.Popen([sys.executable, "-m", "a2pm.cli", *map(str, args)], env=env,
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)

@@ -43,23 +43,19 @@ def workers(server) -> list[dict]:
     return httpx.get(server.url + "/v1/info", timeout=30).json()["workers"]
 
 
-def test_eight_parallel_requests_all_answered(server, big_files):
+def test_eight_parallel_requests_all_answered_the_refused_with_retry_after(server, big_files):
+    # one burst proves both: capacity 2 + queue 2 serve at least 2, the rest are refused
+    # with 503 overloaded and a Retry-After
     def one(_):
         return httpx.post(server.url + "/v1/match", files=big_files, data={"options": SLOW},
-                          timeout=120).status_code
+                          timeout=120)
     t0 = time.monotonic()
     with ThreadPoolExecutor(8) as ex:
-        codes = list(ex.map(one, range(8)))
+        answers = list(ex.map(one, range(8)))
+    codes = [r.status_code for r in answers]
     assert all(c in (200, 503) for c in codes), codes
     assert codes.count(200) >= 2  # both workers served (capacity 2 + queue 2)
     assert time.monotonic() - t0 < 100
-
-
-def test_overload_answer_has_retry_after(server, big_files):
-    def one(_):
-        return httpx.post(server.url + "/v1/match", files=big_files, data={"options": SLOW}, timeout=120)
-    with ThreadPoolExecutor(8) as ex:
-        answers = list(ex.map(one, range(8)))
     refused = [r for r in answers if r.status_code == 503]
     assert refused and all(r.headers.get("Retry-After") for r in refused)
     assert all(r.json()["error"]["code"] == "overloaded" for r in refused)
