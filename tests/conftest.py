@@ -8,6 +8,9 @@ from pathlib import Path
 
 # before torch is imported: spinning OpenMP waits collapse speed on a shared 2-core machine
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+# under pytest-xdist (one test process a core) each process takes one core's threads
+if os.environ.get("PYTEST_XDIST_WORKER"):
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import pytest
 
@@ -34,3 +37,12 @@ def data_dir() -> Path:
 @pytest.fixture(scope="session")
 def kitti_rows() -> list[dict]:
     return manifest_rows("kitti00")
+
+
+def pytest_xdist_auto_num_workers(config):
+    """``-n auto`` (pyproject's addopts): one test process a core, at most 2. Measured on this
+    project's 2-core machines (the closing note of issue 30): the service tests wait on their
+    servers and the models run no faster on 2 torch threads than on 1, so two processes of one
+    thread each finish the suite sooner; more than 2 was never measured (each process may start
+    its own Ray cluster)."""
+    return max(1, min(2, os.cpu_count() or 1))
