@@ -23,6 +23,7 @@ COMMAND_MODULES = (
     "a2pm.bench.cli",  # a2pm bench match, segment, pairs (the library's benchmarks)
     "a2pm.segmentation.cli",
     "a2pm.sfm.cli",  # a2pm match-pairs, a2pm sfm
+    "a2pm.localize.cli",  # a2pm map ..., a2pm localize, a2pm bench localize / retrieval
     "service.cli",  # a2pm serve (the FastAPI app lives outside the library)
     "service.bench.cli",  # a2pm bench service, overload, soak (the service's benchmarks)
 )

@@ -8,7 +8,7 @@ way.  Validation raises one of these; it never uses ``assert``.
 
 from __future__ import annotations
 
-__all__ = ["A2PMError", "InputError", "ConfigError", "ModelError", "DataError"]
+__all__ = ["A2PMError", "InputError", "ConfigError", "ModelError", "DataError", "ArchiveError"]
 
 
 class A2PMError(Exception):
@@ -52,3 +52,18 @@ class DataError(A2PMError):
 
     code = "invalid_data"
     status = 400
+
+
+class ArchiveError(InputError):
+    """A map archive refused (:func:`a2pm.localize.unpack`); ``reason`` says why: corrupt,
+    truncated, unsafe_path, link, oversize (HTTP 413), not_a_map, checksum, exists (409)."""
+
+    code = "invalid_archive"
+
+    def __init__(self, message: str, reason: str, field: str | None = "archive"):
+        super().__init__(message, field=field)
+        self.reason = reason
+        self.status = {"oversize": 413, "exists": 409}.get(reason, 400)
+
+    def to_dict(self) -> dict:
+        return {**super().to_dict(), "reason": self.reason}

@@ -276,8 +276,14 @@ def fundamental_from_pose(R, t, K0, K1) -> np.ndarray:
 
 
 def rotation_error_deg(R_est, R_gt) -> float:
-    cos = (np.trace(np.asarray(R_est).T @ np.asarray(R_gt)) - 1.0) / 2.0
-    return float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
+    """The angle of ``R_est^T R_gt`` in degrees, as atan2(sin, cos) from its antisymmetric
+    part and its trace: arccos of the trace alone is ill-conditioned near 0, and a truth
+    written with 6 decimals is orthonormal to ~1e-6 only, which moved arccos's small angles
+    by up to ~0.05 deg (measured on Strecha's cameras: 0.000 instead of 0.042 deg)."""
+    M = np.asarray(R_est, dtype=np.float64).T @ np.asarray(R_gt, dtype=np.float64)
+    sin = 0.5 * np.linalg.norm([M[2, 1] - M[1, 2], M[0, 2] - M[2, 0], M[1, 0] - M[0, 1]])
+    cos = (np.trace(M) - 1.0) / 2.0
+    return float(np.degrees(np.arctan2(sin, cos)))
 
 
 def translation_error_deg(t_est, t_gt) -> float:

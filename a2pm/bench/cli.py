@@ -1,4 +1,4 @@
-"""``a2pm bench match``, ``a2pm bench segment`` and ``a2pm bench pairs``: the library's
+"""``a2pm bench match``, ``segment``, ``pairs``, ``localize`` and ``retrieval``: the library's
 benchmarks on the command line (registered through a2pm.cli.COMMAND_MODULES).
 
 The benchmarks themselves (:mod:`.match`, :mod:`.segment`, :mod:`.pairs`) are imported
@@ -19,6 +19,7 @@ def register(commands, bench) -> None:
     _register_match(bench)
     _register_segment(bench)
     _register_pairs(bench)
+    _register_localize(bench)
 
 
 # ------------------------------------------------------------------ a2pm bench match
@@ -166,3 +167,53 @@ def _bench_pairs(args) -> int:
         atomic_write_text(Path(args.json), text + "\n")
     print(text)
     return 0
+
+
+# ------------------------------------------------------------------ a2pm bench localize, retrieval
+
+def _bench_localize(args) -> int:
+    from ..localize.cli import loc_conf, pipeline, write_json
+    from .localize import bench_localize
+    sweep = None
+    if args.sweep_json:
+        floats = lambda text: [float(v) for v in text.split(",") if v]  # noqa: E731
+        sweep = {"json": args.sweep_json, "ks": [int(v) for v in floats(args.ks)],
+                 "radii": floats(args.radii), "max_errors": floats(args.max_errors)}
+    out = bench_localize(args.map, args.queries, args.cameras, conf=loc_conf(args),
+                         subset=args.subset, arbitrary_scale=args.arbitrary_scale,
+                         pipeline=pipeline(args), details=args.details, sweep=sweep,
+                         progress=not args.no_progress)
+    write_json(args.json, out)
+    return 0
+
+
+def _bench_retrieval(args) -> int:
+    from ..localize.cli import write_json
+    from .localize import bench_retrieval
+    sizes = [int(s) for s in args.sizes.split(",") if s]
+    write_json(args.json, bench_retrieval(sizes, dim=args.dim, k=args.k))
+    return 0
+
+
+def _register_localize(bench) -> None:
+    from ..localize.cli import localize_flags
+    p = bench.add_parser("localize", help="localization accuracy against ground truth")
+    localize_flags(p)
+    p.add_argument("--arbitrary-scale", action="store_true",
+                   help="the truth's unit is arbitrary: positions as a share of the largest "
+                        "distance between two database cameras")
+    p.add_argument("--json", metavar="OUT")
+    p.add_argument("--sweep-json", metavar="OUT",
+                   help="also redo the 2D-3D step and the pose with the same matches for "
+                        "every --ks x --radii x --max-errors, and write the figures here")
+    p.add_argument("--ks", default="1,2,3,5", metavar="K,K,...")
+    p.add_argument("--radii", default="0.5,1,2,4,8", metavar="PX,PX,...")
+    p.add_argument("--max-errors", default="4,8,12,16", metavar="PX,PX,...")
+    p.set_defaults(func=_bench_localize)
+
+    p = bench.add_parser("retrieval", help="retrieval time against synthetic index sizes")
+    p.add_argument("--sizes", default="1000,10000,100000")
+    p.add_argument("--dim", type=int, default=1024)
+    p.add_argument("--k", type=int, default=5)
+    p.add_argument("--json", metavar="OUT")
+    p.set_defaults(func=_bench_retrieval)

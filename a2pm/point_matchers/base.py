@@ -146,7 +146,7 @@ class PointMatcher:
             self.feature_stats["extractions"] += 1
             with torch.inference_mode():
                 return self.extract(image)
-        key = content_key(image, f"features/{self.name}", dict(self.conf), self.features_version)
+        key = self._feature_key(image)
 
         def compute():
             with torch.inference_mode():
@@ -154,6 +154,14 @@ class PointMatcher:
         value, hit = self.cache.get_or_compute(key, compute)
         self.feature_stats["hits" if hit else "extractions"] += 1
         return value
+
+    def feature_key(self, image: np.ndarray) -> str:
+        """The cache key under which :meth:`features` keeps ``image``'s features (a caller
+        holding them, e.g. a localization map, can put them there with ``cache.set``)."""
+        return self._feature_key(pad_to(check_image(image, "image"), self.min_side))
+
+    def _feature_key(self, padded: np.ndarray) -> str:
+        return content_key(padded, f"features/{self.name}", dict(self.conf), self.features_version)
 
     def prepare(self, image: np.ndarray) -> dict[str, bool]:
         """Put ``image``'s features into the cache now; ``{"features": hit}`` (``{}`` for a

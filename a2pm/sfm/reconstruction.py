@@ -20,10 +20,12 @@ from typing import Mapping
 import numpy as np
 
 from ..config import merge_conf
+from ..errors import ConfigError
 from ..geometry import rotation_error_deg
 from ._io import TMP_PREFIX, Camera, atomic_path, atomic_write_text
 
-__all__ = ["default_conf", "main", "umeyama", "summarize", "SUMMARY_KEYS"]
+__all__ = ["default_conf", "main", "incremental_mapping", "umeyama", "summarize",
+           "SUMMARY_KEYS"]
 
 log = logging.getLogger(__name__)
 
@@ -38,6 +40,9 @@ default_conf = {
     "refine_intrinsics": None,  # None: only when --cameras does not give K (COLMAP refines f, k)
     "random_seed": 0,        # choice: the same database gives the same model
     "num_threads": -1,       # COLMAP default: every core
+    # pycolmap.IncrementalPipelineOptions overrides by attribute path, e.g.
+    # {"mapper.init_min_tri_angle": 8}; choice: none, COLMAP's defaults
+    "options": {},
 }
 
 
@@ -93,10 +98,41 @@ def summarize(rec, n_images: int, n_pairs: int, seconds: float,
     return out
 
 
+def _set_option(options, path: str, value) -> None:
+    *parents, leaf = path.split(".")
+    target = options
+    try:
+        for name in parents:
+            target = getattr(target, name)
+        if not hasattr(target, leaf) or leaf.startswith("_"):
+            raise AttributeError(leaf)
+        setattr(target, leaf, value)
+    except (AttributeError, TypeError) as exc:
+        raise ConfigError(f"mapping option {path!r}={value!r}: not a setting of pycolmap's "
+                          f"IncrementalPipelineOptions ({exc})", field="mapping") from None
+
+
 def main(conf: Mapping | None, out_dir: str | os.PathLike, images_dir: str | os.PathLike,
          known_intrinsics: bool):
     """Map ``OUT_DIR/database.db``; write the largest model to ``OUT_DIR/model``.  Returns
     that :class:`pycolmap.Reconstruction`, or None when nothing was registered."""
+    out_dir = Path(out_dir)
+    models = incremental_mapping(conf, out_dir, images_dir, known_intrinsics)
+    best = models[0] if models else None
+    if best is None:
+        if (out_dir / "model").is_dir():  # an earlier run's: not this database's model
+            shutil.rmtree(out_dir / "model")
+        return None
+    with atomic_path(out_dir / "model") as tmp:
+        tmp.mkdir()
+        best.write(tmp)
+    return best
+
+
+def incremental_mapping(conf: Mapping | None, out_dir: str | os.PathLike,
+                        images_dir: str | os.PathLike, known_intrinsics: bool) -> list:
+    """Map ``OUT_DIR/database.db``: every model COLMAP builds (disconnected scenes make
+    several) with an image registered, largest first; nothing is written."""
     import pycolmap
 
     conf = merge_conf(default_conf, conf, owner="sfm reconstruction")
@@ -113,18 +149,14 @@ def main(conf: Mapping | None, out_dir: str | os.PathLike, images_dir: str | os.
     options.ba_refine_extra_params = refine
     options.ba_refine_principal_point = False
     options.extract_colors = False
+    for path, value in dict(conf["options"]).items():
+        _set_option(options, path, value)
     with tempfile.TemporaryDirectory(prefix=TMP_PREFIX + "mapping.", dir=out_dir) as scratch:
         models = pycolmap.incremental_mapping(out_dir / "database.db", Path(images_dir),
                                               Path(scratch), options)
-        best = max(models.values(), key=lambda r: r.num_reg_images(), default=None)
-        if best is None or best.num_reg_images() == 0:
-            if (out_dir / "model").is_dir():  # an earlier run's: not this database's model
-                shutil.rmtree(out_dir / "model")
-            return None
-        with atomic_path(out_dir / "model") as tmp:
-            tmp.mkdir()
-            best.write(tmp)
-    return best
+    # sorted() is stable: of equal sizes the first COLMAP made comes first (max() took it)
+    return sorted((r for r in models.values() if r.num_reg_images() > 0),
+                  key=lambda r: -r.num_reg_images())
 
 
 def write_summary(out_dir: Path, summary: dict) -> None:

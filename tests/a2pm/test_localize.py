@@ -1,0 +1,491 @@
+"""Localization (issue 26) on real fountain-P11 images with real pycolmap: one small map
+(the even images of 0000-0006) built once, the odd ones localized through the library and
+the CLI, the results file read back and resumed, EXIF and inferred intrinsics, a map built
+with another matcher, an imported COLMAP model, the archive round trip, and every bad
+input of the issue."""
+
+from __future__ import annotations
+
+import io
+import json
+import shutil
+import subprocess
+import sys
+import tarfile
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from a2pm.cache import Cache
+from a2pm.cli import main as cli
+from a2pm.errors import ArchiveError, ConfigError, InputError
+from a2pm.geometry import rotation_error_deg
+from a2pm.localize import Localizer, Map, build, import_model, info, pack, unpack, verify
+from a2pm.localize.files import ResultsWriter, read_queries, read_results
+from a2pm.localize.retrieval import RetrievalIndex, vlad, widen
+from a2pm.pipeline import Pipeline
+from a2pm.sfm._io import read_camera_lines
+from a2pm.sfm.reconstruction import umeyama
+
+pytestmark = pytest.mark.slow
+
+# a2pm sfm's defaults (ALIKED+LightGlue at 1024 px), on four images; queries retrieve k=2
+CONF: dict = {}
+LOC = {"k": 2}
+NAMES = [f"{i:04d}.jpg" for i in range(7)]  # the map: 0000 0002 0004 0006; queries: the odd ones
+# the issue's target: 0.03 % of fountain's extent (14.8 m: 4.4 mm) and 0.05 deg, for the dev
+# protocol's six-image map; this four-image map's own cameras are 0.05-0.065 deg off the truth
+# after the alignment (measured), a floor for every query, hence 0.08 deg (measured: 3.2 mm,
+# 0.056 deg)
+POSITION_BOUND_M = 0.0044
+ROTATION_BOUND_DEG = 0.08
+
+
+@pytest.fixture(scope="session")
+def fountain(data_dir) -> Path:
+    return data_dir / "sfm" / "fountain-P11"
+
+
+@pytest.fixture(scope="session")
+def images(fountain, tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("fountain7")
+    for n in NAMES:
+        (root / n).symlink_to(fountain / "images" / n)
+    return root
+
+
+@pytest.fixture(scope="session")
+def pipeline(tmp_path_factory):
+    return Pipeline(device="cpu", cache=Cache(tmp_path_factory.mktemp("cache")))
+
+
+@pytest.fixture(scope="session")
+def built(images, fountain, pipeline, tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("maps") / "fountain"
+    build(images, out, cameras=fountain / "cameras.jsonl", conf=CONF, subset="even",
+          pipeline=pipeline, progress=False)
+    return out
+
+
+@pytest.fixture(scope="session")
+def the_map(built) -> Map:
+    return Map.load(built)
+
+
+@pytest.fixture(scope="session")
+def truth(fountain) -> dict:
+    return {p.name: cam for p, cam in read_camera_lines(fountain / "cameras.jsonl").items()}
+
+
+@pytest.fixture(scope="session")
+def localizer(the_map, pipeline) -> Localizer:
+    loc = Localizer(the_map, LOC, pipeline=pipeline)
+    loc.warm()
+    return loc
+
+
+def errors(the_map, result, cam, truth) -> tuple[float, float]:
+    """The pose's position (m) and rotation (deg) errors after aligning the map's database
+    cameras to the truth (Umeyama), as a2pm bench localize does."""
+    rec = the_map.models[result["model"]]
+    ims = [im for im in rec.images.values() if im.has_pose]
+    s, Ra, ta = umeyama(np.array([im.projection_center() for im in ims]),
+                        np.array([truth[im.name].center for im in ims]))
+    R, t = np.array(result["cam_from_world"]["R"]), np.array(result["cam_from_world"]["t"])
+    c = s * Ra @ (-R.T @ t) + ta
+    return float(np.linalg.norm(c - cam.center)), float(rotation_error_deg(R @ Ra.T, cam.R))
+
+
+# ----------------------------------------------------------------------------- the map
+
+def test_map_folder(built, the_map):
+    manifest = json.loads((built / "map.json").read_text())
+    assert manifest["format"] == "a2pm-map" and manifest["version"] == 1
+    assert manifest["images"] == ["0000.jpg", "0002.jpg", "0004.jpg", "0006.jpg"]
+    assert manifest["settings"]["matcher"] == "aliked_lightglue"
+    assert manifest["settings"]["size"] == 1024 and manifest["settings"]["subset"] == "even"
+    for rel in ("keypoints.h5", "retrieval.npz", "features.h5", "images/0000.jpg",
+                "models/0/points3D.bin"):
+        assert rel in manifest["files"] and len(manifest["files"][rel]["sha256"]) == 64
+    # the images are the originals, byte for byte
+    assert (built / "images" / "0002.jpg").read_bytes() == \
+        (Path(the_map.image_path("0002.jpg")).read_bytes())
+    assert len(the_map.models) == 1 and the_map.models[0].num_reg_images() == 4
+    # keypoints and their 3D point ids agree with the model (COLMAP's +0.5 convention undone)
+    rec = the_map.models[0]
+    im = next(i for i in rec.images.values() if i.name == "0004.jpg")
+    ids = the_map.point3D_ids["0004.jpg"][0]
+    j = int(np.nonzero(ids >= 0)[0][0])
+    assert im.points2D[j].point3D_id == ids[j]
+    np.testing.assert_allclose(the_map.keypoints["0004.jpg"][j], im.points2D[j].xy - 0.5,
+                               atol=1e-4)
+    out = info(built)
+    assert out["n_images"] == 4 and out["n_models"] == 1
+    assert out["models"][0]["n_points3d"] > 500
+    assert out["retrieval"]["matcher"] == "aliked_lightglue"
+
+
+def test_map_info_cli(built, capsys):
+    assert cli(["map", "info", str(built), "--verify"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["n_images"] == 4 and "images" not in out["models"][0]
+
+
+# ----------------------------------------------------------------------------- localizing
+
+def test_localize_held_back_images(localizer, the_map, images, truth):
+    pos, rot = [], []
+    for name in ("0001.jpg", "0003.jpg", "0005.jpg"):
+        r = localizer.localize(images / name, K=truth[name].K)
+        assert r["localized"], r["reason"]
+        assert r["intrinsics_source"] == "request" and r["reason"] is None
+        assert r["inliers"] >= 300 and r["model"] == 0
+        assert set(r["timings"]) == {"decode", "features", "retrieval", "matching",
+                                     "correspondences", "pose", "total"}
+        assert [d["name"] for d in r["retrieved"]] and \
+            sum(d["inliers"] for d in r["db_images"]) >= r["inliers"]
+        q = np.array(r["cam_from_world"]["qvec"])
+        assert abs(np.linalg.norm(q) - 1) < 1e-9 and q[0] >= 0
+        json.dumps(r)  # JSON-ready
+        p, a = errors(the_map, r, truth[name], truth)
+        pos.append(p)
+        rot.append(a)
+    assert np.median(pos) <= POSITION_BOUND_M, pos
+    assert np.median(rot) <= ROTATION_BOUND_DEG, rot
+
+
+def test_warm_map_recomputes_nothing(localizer, images, truth):
+    pm = localizer.matcher
+    before = pm.feature_stats["extractions"]
+    localizer.localize(images / "0003.jpg", K=truth["0003.jpg"].K)
+    # the query's features at most (once: retrieval and matching share them), none of the map's
+    assert pm.feature_stats["extractions"] - before <= 1
+    assert localizer.warm()["cached"] == 4
+
+
+def test_exif_and_inferred_intrinsics(localizer, the_map, fountain, truth, tmp_path):
+    from PIL import Image
+    name = "0005.jpg"
+    cam = truth[name]
+    f35 = cam.K[0, 0] * 43.2666 / float(np.hypot(cam.width, cam.height))
+    with Image.open(fountain / "images" / name) as im:
+        exif = Image.Exif()
+        exif.get_ifd(0x8769)[0xA405] = int(round(f35))  # FocalLengthIn35mmFilm, Exif IFD
+        buf = io.BytesIO()
+        im.save(buf, "JPEG", quality=95, exif=exif)
+    data = buf.getvalue()
+    r = localizer.localize(data)  # bytes: EXIF read from them
+    assert r["localized"] and r["intrinsics_source"] == "exif"
+    assert abs(r["K"][0][0] - cam.K[0, 0]) / cam.K[0, 0] < 0.02
+    r = localizer.localize(fountain / "images" / name)  # no K, no EXIF: inferred and refined
+    assert r["localized"] and r["intrinsics_source"] == "inferred"
+    assert abs(r["K"][0][0] - cam.K[0, 0]) / cam.K[0, 0] < 0.02, r["K"]
+    p, a = errors(the_map, r, cam, truth)
+    # a free focal length trades with depth: a 1 % focal error moves the camera ~1 % of its
+    # distance to the scene (measured: 0.10 m at ~8 m); the recall bin (0.25 m, 2 deg)
+    assert p < 0.25 and a < 2.0, (p, a)
+
+
+def test_unrelated_query_is_refused_not_raised(localizer, data_dir):
+    temple = sorted((data_dir / "sfm" / "temple-ring" / "images").iterdir())[0]
+    r = localizer.localize(temple)
+    assert r["localized"] is False and r["cam_from_world"] is None
+    assert "too few" in r["reason"]
+    r = localizer.localize(np.zeros((480, 640, 3), np.uint8))
+    assert r["localized"] is False and r["reason"]
+
+
+def test_bad_query_input(localizer):
+    with pytest.raises(InputError) as e:
+        localizer.localize(np.zeros((480, 640, 3), np.uint8), K=np.eye(2))
+    assert e.value.field == "K"
+    with pytest.raises(InputError):
+        localizer.localize(b"not an image")
+    with pytest.raises(ConfigError) as e:
+        Localizer(localizer.map, {"k": 0}, pipeline=localizer.pipeline)
+    assert e.value.field == "k"
+    with pytest.raises(ConfigError):
+        Localizer(localizer.map, {"nope": 1}, pipeline=localizer.pipeline)
+
+
+def test_another_matcher_than_the_maps(the_map, pipeline, images, truth):
+    loc = Localizer(the_map, {**LOC, "matcher": "xfeat_lighterglue",
+                              "matcher_conf": {"max_keypoints": 2048}}, pipeline=pipeline)
+    assert loc.warm()["computed"] == 4  # the map stores ALIKED's features, not XFeat's
+    r = loc.localize(images / "0003.jpg", K=truth["0003.jpg"].K)
+    assert r["localized"], r["reason"]
+    p, a = errors(the_map, r, truth["0003.jpg"], truth)
+    assert p < 0.05 and a < 0.5
+
+
+# ----------------------------------------------------------------------------- the CLI
+
+def test_cli_localize_results_and_resume(built, images, fountain, tmp_path, capsys, truth):
+    out = tmp_path / "poses.txt"
+    args = ["localize", "--map", str(built), "--queries", str(images), "--subset", "odd",
+            "--cameras", str(fountain / "cameras.jsonl"), "--out", str(out), "--no-progress",
+            "--k", "2"]
+    assert cli(args) == 0
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert summary["localized"] == 3 and summary["skipped"] == 0
+    poses = read_results(out)
+    assert sorted(poses) == ["0001.jpg", "0003.jpg", "0005.jpg"]
+    for line in out.read_text().splitlines():
+        assert len(line.split()) == 8
+    # resume: everything there is skipped
+    assert cli(args) == 0
+    assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["skipped"] == 3
+    # a run killed in the middle of a line: the cut line is dropped and redone
+    lines = out.read_text().splitlines()
+    out.write_text("\n".join(lines[:2]) + "\n" + lines[2][:20])
+    assert cli(args) == 0
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert summary["skipped"] == 2 and summary["localized"] == 1
+    again = read_results(out)
+    assert sorted(again) == sorted(poses)
+    for name in poses:
+        np.testing.assert_allclose(again[name][1], poses[name][1], atol=1e-6)
+
+
+def test_query_list_with_cameras(images, truth, tmp_path):
+    cam = truth["0003.jpg"]
+    K = cam.K
+    lst = tmp_path / "queries.txt"
+    lst.write_text(f"# hloc style\n{images / '0003.jpg'} PINHOLE {cam.width} {cam.height} "
+                   f"{K[0, 0]} {K[1, 1]} {K[0, 2] + 0.5} {K[1, 2] + 0.5}\n"
+                   f"{images / '0001.jpg'}\n")
+    qs = read_queries(lst)
+    assert [q.K is None for q in qs] == [False, True]
+    np.testing.assert_allclose(qs[0].K, K)
+    lst.write_text(f"{images / '0003.jpg'} OPENCV 1 2 3\n")
+    with pytest.raises(InputError, match="line 1"):
+        read_queries(lst)
+
+
+def run_cli(*args) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "a2pm.cli", *args], capture_output=True,
+                          text=True, timeout=120)
+
+
+def test_cli_errors_one_line_exit_2(tmp_path, built, capsys):
+    r = run_cli("map", "info", str(tmp_path / "nowhere"))  # the real command, end to end
+    assert r.returncode == 2 and r.stderr.strip().count("\n") == 0, r.stderr
+    assert r.stderr.startswith("a2pm: error: unknown map"), r.stderr
+    for args in (["localize", "--map", str(tmp_path / "nowhere"), "--queries", str(tmp_path),
+                  "--out", str(tmp_path / "p.txt")],
+                 ["map", "unpack", str(tmp_path / "none.tar.gz"), "--out", str(tmp_path / "m")],
+                 ["localize", "--map", str(built), "--queries", str(tmp_path / "nope.txt"),
+                  "--out", str(tmp_path / "p.txt")],
+                 ["map", "build", "--images", str(tmp_path), "--out", str(tmp_path / "m")]):
+        assert cli(args) == 2, args
+        err = capsys.readouterr().err
+        lines = [x for x in err.splitlines() if x.strip()]
+        assert len(lines) == 1 and lines[0].startswith("a2pm: error:"), err
+    assert not (tmp_path / "m").exists() and not (tmp_path / "p.txt").exists()
+
+
+# ----------------------------------------------------------------------------- import
+
+def test_import_colmap_text_model(the_map, built, pipeline, tmp_path, images, truth):
+    model = tmp_path / "sparse" / "0"
+    model.mkdir(parents=True)
+    the_map.models[0].write_text(str(model))  # COLMAP's text format, as hloc can write it
+    out = import_model(tmp_path / "sparse", built / "images", tmp_path / "imported",
+                       conf=CONF, pipeline=pipeline)
+    assert out["n_images"] == 4 and out["settings"]["source"] == "import"
+    m = Map.load(tmp_path / "imported")
+    np.testing.assert_allclose(m.keypoints["0002.jpg"], the_map.keypoints["0002.jpg"], atol=1e-4)
+    r = Localizer(m, LOC, pipeline=pipeline).localize(images / "0001.jpg",
+                                                      K=truth["0001.jpg"].K)
+    assert r["localized"]
+    with pytest.raises(InputError) as e:
+        import_model(tmp_path / "sparse", tmp_path, tmp_path / "imported2", pipeline=pipeline)
+    assert e.value.field == "images" and not (tmp_path / "imported2").exists()
+
+
+# ----------------------------------------------------------------------------- archives
+
+def test_archive_round_trip(built, tmp_path, pipeline, images, truth, localizer):
+    archive = pack(built, tmp_path / "fountain.tar.gz")
+    assert pack(built, tmp_path / "again.tar.gz").read_bytes() == archive.read_bytes()
+    out = unpack(archive, tmp_path / "unpacked")
+    verify(out, checksums=True, exact=True)
+    m = Map.load(out)
+    assert m.names == localizer.map.names
+    loc = Localizer(m, LOC, pipeline=pipeline)
+    warm = loc.warm()
+    assert warm["computed"] == 0  # from the map's stored features or the cache
+    a = loc.localize(images / "0005.jpg", K=truth["0005.jpg"].K)
+    b = localizer.localize(images / "0005.jpg", K=truth["0005.jpg"].K)
+    np.testing.assert_allclose(a["cam_from_world"]["t"], b["cam_from_world"]["t"], atol=1e-9)
+    # CLI
+    assert cli(["map", "pack", str(built), "--out", str(tmp_path / "cli.tar.gz")]) == 0
+    assert cli(["map", "unpack", str(tmp_path / "cli.tar.gz"), "--out",
+                str(tmp_path / "cli_map")]) == 0
+    assert (tmp_path / "cli_map" / "map.json").is_file()
+
+
+def _tar(path: Path, members: list[tuple[tarfile.TarInfo, bytes | None]]) -> Path:
+    with tarfile.open(path, "w:gz") as tar:
+        for info_, data in members:
+            tar.addfile(info_, io.BytesIO(data) if data is not None else None)
+    return path
+
+
+def _file(name: str, data: bytes) -> tuple[tarfile.TarInfo, bytes]:
+    ti = tarfile.TarInfo(name)
+    ti.size = len(data)
+    return ti, data
+
+
+def _map_members(built: Path, top: str = "m", change: str | None = None):
+    out = []
+    for p in sorted(built.rglob("*")):
+        if p.is_file():
+            rel = p.relative_to(built).as_posix()
+            data = p.read_bytes()
+            if rel == change:
+                data = data[:-1] + bytes([data[-1] ^ 1])
+            out.append(_file(f"{top}/{rel}", data))
+    return out
+
+
+@pytest.mark.parametrize("case", ["corrupt", "truncated", "checksum", "escape", "absolute",
+                                  "symlink", "hardlink", "oversize", "not_a_map", "two_tops",
+                                  "unlisted"])
+def test_bad_archives_refused(case, built, tmp_path):
+    good = pack(built, tmp_path / "good.tar.gz")
+    bad = tmp_path / "bad.tar.gz"
+    limits = None
+    expected = case
+    if case == "corrupt":
+        data = bytearray(good.read_bytes())
+        data[len(data) // 2: len(data) // 2 + 64] = bytes(64)
+        bad.write_bytes(bytes(data))
+        expected = ("corrupt", "truncated")
+    elif case == "truncated":
+        bad.write_bytes(good.read_bytes()[: good.stat().st_size * 2 // 3])
+    elif case == "checksum":
+        _tar(bad, _map_members(built, change="keypoints.h5"))
+    elif case == "escape":
+        _tar(bad, _map_members(built) + [_file("m/../../evil.txt", b"x")])
+        expected = "unsafe_path"
+    elif case == "absolute":
+        _tar(bad, [_file("/tmp/evil.txt", b"x")] + _map_members(built))
+        expected = "unsafe_path"
+    elif case in ("symlink", "hardlink"):
+        ti = tarfile.TarInfo("m/images/link.jpg")
+        ti.type = tarfile.SYMTYPE if case == "symlink" else tarfile.LNKTYPE
+        ti.linkname = "/etc/passwd"
+        _tar(bad, _map_members(built) + [(ti, None)])
+        expected = "link"
+    elif case == "oversize":
+        bad = good
+        limits = {"max_bytes": 100_000}
+    elif case == "not_a_map":
+        _tar(bad, [_file("m/hello.txt", b"hello")])
+    elif case == "two_tops":
+        _tar(bad, _map_members(built) + [_file("other/x.txt", b"x")])
+        expected = "unsafe_path"
+    elif case == "unlisted":
+        _tar(bad, _map_members(built) + [_file("m/images/extra.jpg", b"x")])
+        expected = "checksum"
+    target = tmp_path / "out" / "map"
+    with pytest.raises(ArchiveError) as e:
+        unpack(bad, target, limits=limits)
+    assert e.value.reason in ((expected,) if isinstance(expected, str) else expected), e.value
+    assert e.value.field == "archive" and e.value.message
+    assert not target.exists()
+    assert not (tmp_path / "evil.txt").exists() and not Path("/tmp/evil.txt").exists()
+    leftovers = list((tmp_path / "out").iterdir()) if (tmp_path / "out").exists() else []
+    assert leftovers == [], leftovers  # nothing half-written beside it either
+
+
+def test_oversize_archive_and_existing_target(built, tmp_path):
+    good = pack(built, tmp_path / "good.tar.gz")
+    with pytest.raises(ArchiveError) as e:
+        unpack(good, tmp_path / "m", limits={"max_archive_bytes": 1000})
+    assert e.value.reason == "oversize" and e.value.status == 413
+    first = unpack(good, tmp_path / "m")
+    with pytest.raises(ArchiveError) as e:
+        unpack(good, first)
+    assert e.value.reason == "exists"
+
+
+def test_damaged_map_folder(built, tmp_path):
+    copy = tmp_path / "copy"
+    shutil.copytree(built, copy)
+    with open(copy / "retrieval.npz", "r+b") as f:
+        f.seek(100)
+        f.write(b"\0" * 8)
+    with pytest.raises(InputError, match="checksum of retrieval.npz") as e:
+        Map.load(copy)
+    assert e.value.field == "map"
+    with pytest.raises(InputError, match="unknown map"):
+        Map.load(tmp_path / "nowhere")
+    (copy / "map.json").write_text("{}")
+    with pytest.raises(InputError, match="not an a2pm-map"):
+        Map.load(copy)
+
+
+def test_build_refuses_bad_input_and_writes_nothing(images, tmp_path, pipeline):
+    out = tmp_path / "m"
+    with pytest.raises(ConfigError) as e:
+        build(images, out, conf={"sfm": {"matcher": "nope"}}, pipeline=pipeline)
+    assert e.value.field == "matcher"
+    with pytest.raises(InputError) as e:
+        build(images, out, cameras=tmp_path / "none.jsonl", pipeline=pipeline)
+    assert e.value.field == "cameras"
+    with pytest.raises(ConfigError) as e:
+        build(images, out, subset="third", pipeline=pipeline)
+    assert e.value.field == "subset"
+    assert not out.exists() and not [p for p in tmp_path.iterdir() if p.name.startswith(".tmp-")]
+
+
+# ----------------------------------------------------------------------------- retrieval
+
+def test_vlad_and_widening():
+    rng = np.random.default_rng(0)
+    words = rng.standard_normal((4, 30, 16)).astype(np.float32)  # 4 "places", 30 words each
+
+    def image(place, n=200):
+        return words[place][rng.integers(0, 30, n)] + \
+            0.05 * rng.standard_normal((n, 16)).astype(np.float32)
+    local = {f"{i}": image(i % 4) for i in range(8)}
+    index = RetrievalIndex.fit(local, {"matcher": "x", "size": 1},
+                               {"n_clusters": 8, "dim": None})
+    assert index.descriptors.shape == (8, 128)
+    np.testing.assert_allclose(np.linalg.norm(index.descriptors, axis=1), 1, atol=1e-5)
+    top = [n for n, _ in index.search(index.describe(image(1, 150)), 2)]
+    assert sorted(top) == ["1", "5"]  # the images of the same place
+    projected = RetrievalIndex.fit(local, {}, {"n_clusters": 8, "dim": 32})
+    assert projected.descriptors.shape == (8, 32)
+    assert sorted(n for n, _ in projected.search(projected.describe(image(2, 150)), 2)) == \
+        ["2", "6"]
+    assert vlad(np.zeros((0, 16)), index.codebook).shape == (128,)
+    cov = {"a": {"b": 5, "c": 9}, "b": {"a": 5}, "c": {"a": 9, "d": 2}}
+    assert widen(["a"], cov, 1) == ["a", "c"]
+    assert widen(["a", "b"], cov, 2) == ["a", "b", "c"]
+
+
+def test_results_writer(tmp_path):
+    path = tmp_path / "r.txt"
+    pose = {"cam_from_world": {"qvec": [1.0, 0.0, 0.0, 0.0], "t": [1.0, 2.0, 3.0]}}
+    with ResultsWriter(path) as w:
+        w.write("a.jpg", pose)
+    assert path.read_text() == "a.jpg 1 0 0 0 1 2 3\n"
+    with ResultsWriter(path) as w:
+        assert w.done == {"a.jpg"}
+        with pytest.raises(InputError):
+            w.write("with space.jpg", pose)
+
+
+def test_rotation_error_keeps_small_angles():
+    """The truth's R are orthonormal to ~1e-6 only (6 decimals): arccos of the trace lost
+    the hundredths of a degree the targets speak of; atan2 keeps them."""
+    from scipy.spatial.transform import Rotation
+    R = Rotation.from_rotvec(np.radians(0.04) * np.array([0.6, 0.8, 0.0])).as_matrix()
+    noisy = np.round(np.eye(3) + np.random.default_rng(0).normal(0, 5e-7, (3, 3)), 6)
+    assert rotation_error_deg(R, noisy) == pytest.approx(0.04, abs=0.003)
+    assert rotation_error_deg(np.eye(3), -np.diag([1.0, -1.0, 1.0])) == pytest.approx(180.0)
