@@ -26,6 +26,7 @@ from .errors import ServiceError, error_body, from_library
 from .engine import Engine
 from .images import image_store
 from .limits import Admission, BodyLimit
+from .maps import MapRegistry
 from .metrics import Metrics
 from .settings import Settings
 
@@ -38,7 +39,7 @@ _HTTP_CODES = {400: "invalid_input", 401: "unauthorized", 404: "not_found",
                422: "invalid_option"}
 
 
-_IMAGE_FIELDS = ("image", "image0", "image1", "image0_id", "image1_id")
+_IMAGE_FIELDS = ("image", "image0", "image1", "image0_id", "image1_id", "archive")
 
 
 def _field_of(loc) -> str | None:
@@ -72,7 +73,11 @@ class _RequestMetrics:
 
 
 #: the routes that run on a worker: admitted (or refused 503) before their body is read
-WORKER_ROUTES = ("/v1/match", "/match", "/v1/images")
+WORKER_ROUTES = ("/v1/match", "/match", "/v1/images", "/v1/localize")
+
+#: room for the multipart framing around a map archive of max_map_bytes (choice: a form's
+#: boundaries and headers are well under 1 KiB; the archive itself is checked to the byte)
+MAP_FORM_SLACK = 64 * 1024
 
 
 def _limits_text() -> str:
@@ -89,7 +94,9 @@ def _limits_text() -> str:
             f"queue of {d['queue_size']} requests: past that 503 at once with Retry-After "
             f"{d['retry_after_s']} s, before the body is read; a deadline of {d['deadline_s']:g} s "
             f"per request, queue wait included (504; options.timeout_s may shorten it). Any "
-            f"image of at least 1x1 pixel is matched (possibly with no matches).")
+            f"image of at least 1x1 pixel is matched (possibly with no matches). A map archive "
+            f"(POST /v1/maps) of at most {d['max_map_bytes']} bytes (413, max_map_bytes), "
+            f"unpacking to at most 4 times that.")
 
 
 def create_app(settings: Settings | None = None, start_pool: bool = True,
@@ -108,6 +115,7 @@ def create_app(settings: Settings | None = None, start_pool: bool = True,
     async def lifespan(app: FastAPI):
         app.state.decode_slots = asyncio.Semaphore(settings.decode_threads)
         if start_pool:
+            await asyncio.get_running_loop().run_in_executor(None, app.state.maps.start)
             engine.start()
         try:
             yield
@@ -119,7 +127,8 @@ def create_app(settings: Settings | None = None, start_pool: bool = True,
         title="a2pm",
         version=__version__,
         description=("Area-to-point image matching (MESA / DMESA) as a service: POST an image pair, "
-                     "get area boxes, point matches and the relative pose. Coordinates are pixels of "
+                     "get area boxes, point matches and the relative pose; upload a map "
+                     "(POST /v1/maps) and localize a query image in it (POST /v1/localize). Coordinates are pixels of "
                      "the images as sent (EXIF orientation applied), x right, y down, the centre of "
                      "the top-left pixel at (0, 0). Every error body is "
                      '{"error": {"code", "message", "field"}}. ' + _limits_text()),
@@ -132,16 +141,20 @@ def create_app(settings: Settings | None = None, start_pool: bool = True,
     app.state.engine = engine
     app.state.metrics = metrics
     app.state.images = image_store(settings, on_error=lambda: metrics.store_error("images"))
+    app.state.maps = MapRegistry(settings.resolved_maps_dir(), settings.max_map_bytes,
+                                 grace_s=settings.deadline_s)
+    metrics.watch_maps(lambda: len(app.state.maps.list()))
 
     @app.exception_handler(ServiceError)
     async def _service_error(request: Request, exc: ServiceError):
-        return JSONResponse(error_body(exc.code, exc.message, exc.field), status_code=exc.status,
-                            headers=exc.headers)
+        return JSONResponse(error_body(exc.code, exc.message, exc.field, exc.reason),
+                            status_code=exc.status, headers=exc.headers)
 
     @app.exception_handler(A2PMError)
     async def _library_error(request: Request, exc: A2PMError):
         err = from_library(exc)
-        return JSONResponse(error_body(err.code, err.message, err.field), status_code=err.status)
+        return JSONResponse(error_body(err.code, err.message, err.field, err.reason),
+                            status_code=err.status)
 
     @app.exception_handler(RequestValidationError)
     async def _validation_error(request: Request, exc: RequestValidationError):
@@ -173,17 +186,22 @@ def create_app(settings: Settings | None = None, start_pool: bool = True,
     def openapi() -> dict:
         """FastAPI's document, plus the schema of the JSON in the options form field."""
         if app.openapi_schema is None:
-            from .schemas import MatchOptions
+            from .schemas import LocalizeOptions, MatchOptions
             doc = FastAPI.openapi(app)
-            doc.setdefault("components", {}).setdefault("schemas", {})["MatchOptions"] = \
-                MatchOptions.model_json_schema(ref_template="#/components/schemas/{model}")
+            schemas = doc.setdefault("components", {}).setdefault("schemas", {})
+            for model in (MatchOptions, LocalizeOptions):
+                schemas[model.__name__] = model.model_json_schema(
+                    ref_template="#/components/schemas/{model}")
         return app.openapi_schema
 
     app.openapi = openapi
 
+    from .map_routes import router as map_router
     from .routes import router
     app.include_router(router)
+    app.include_router(map_router)
     app.add_middleware(Admission, engine=engine, paths=WORKER_ROUTES)
-    app.add_middleware(BodyLimit, max_bytes=settings.max_body_bytes)
+    app.add_middleware(BodyLimit, max_bytes=settings.max_body_bytes, paths={
+        "/v1/maps": (settings.max_map_bytes + MAP_FORM_SLACK, "max_map_bytes")})
     app.add_middleware(_RequestMetrics, metrics=metrics)
     return app

@@ -19,6 +19,7 @@ class ServiceError(Exception):
 
     code = "internal_error"
     status = 500
+    reason: str | None = None
 
     def __init__(self, message: str, field: str | None = None, headers: dict | None = None):
         super().__init__(message)
@@ -76,8 +77,12 @@ def _text(value: str | None) -> str | None:
     return value if value is None else value.encode("utf-8", "backslashreplace").decode("utf-8")
 
 
-def error_body(code: str, message: str, field: str | None = None) -> dict:
-    return {"error": {"code": code, "message": _text(message), "field": _text(field)}}
+def error_body(code: str, message: str, field: str | None = None,
+               reason: str | None = None) -> dict:
+    body = {"code": code, "message": _text(message), "field": _text(field)}
+    if reason is not None:  # invalid_archive: why (a2pm.errors.ArchiveError.reason)
+        body["reason"] = reason
+    return {"error": body}
 
 
 def from_library(exc: A2PMError | dict) -> ServiceError:
@@ -86,4 +91,5 @@ def from_library(exc: A2PMError | dict) -> ServiceError:
     d = exc if isinstance(exc, dict) else {**exc.to_dict(), "status": exc.status}
     err = ServiceError(d["message"], d.get("field"))
     err.code, err.status = d["code"], int(d.get("status", 500))
+    err.reason = d.get("reason")
     return err

@@ -57,17 +57,25 @@ class Admission:
             self.engine.release()
 
 
-class BodyLimit:
-    def __init__(self, app, max_bytes: int):
-        self.app = app
-        self.max_bytes = max_bytes
+_FIELDS = {"max_map_bytes": "archive"}
 
-    def _message(self) -> str:
-        return f"the request body is larger than the limit of {self.max_bytes} bytes"
+
+class BodyLimit:
+    """``max_bytes`` per request body; ``paths``: ``{path: (max_bytes, name)}`` for the POST
+    routes with a limit of their own (``/v1/maps``: ``max_map_bytes``)."""
+
+    def __init__(self, app, max_bytes: int, paths: dict | None = None):
+        self.app = app
+        self.default = (max_bytes, "max_body_bytes")
+        self.paths = dict(paths or {})
 
     async def __call__(self, scope, receive, send):
         if scope["type"] != "http":
             return await self.app(scope, receive, send)
+        limit, limit_name = (self.paths.get(scope["path"], self.default)
+                             if scope["method"] == "POST" else self.default)
+        text = f"the request body is larger than the limit of {limit} bytes ({limit_name})"
+        field = _FIELDS.get(limit_name)
         declared = None
         for name, value in scope.get("headers", ()):
             if name == b"content-length":
@@ -75,8 +83,8 @@ class BodyLimit:
                     declared = int(value)
                 except ValueError:
                     declared = None
-        if declared is not None and declared > self.max_bytes:
-            await send_error(send, PayloadTooLarge(self._message()), {"connection": "close"})
+        if declared is not None and declared > limit:
+            await send_error(send, PayloadTooLarge(text, field=field), {"connection": "close"})
             return
         seen = 0
 
@@ -85,8 +93,8 @@ class BodyLimit:
             message = await receive()
             if message["type"] == "http.request":
                 seen += len(message.get("body", b""))
-                if seen > self.max_bytes:
-                    raise BodyTooLarge(self._message())
+                if seen > limit:
+                    raise BodyTooLarge(text, field=field)
             return message
 
         await self.app(scope, counted, send)

@@ -6,7 +6,10 @@
 ``a2pm_cache_lookups_total{product,result}``, ``a2pm_cache_hit_ratio``,
 ``a2pm_cache_tier_hits_total{tier}`` (memory, redis, disk: where the hits were found),
 ``a2pm_store_errors_total{store,part}`` (a shared store that failed: the request went on
-without it) and ``a2pm_engine_info{engine}``.  The names are the same under both engines.
+without it), ``a2pm_engine_info{engine}``, and for localization
+``a2pm_localize_stage_seconds{stage}`` (decode, queue, load, features, retrieval, matching,
+correspondences, pose, total), ``a2pm_localizations_total{result}`` (localized,
+not_localized) and ``a2pm_maps`` (maps in the maps dir, read at each scrape).  The names are the same under both engines.
 """
 
 from __future__ import annotations
@@ -36,6 +39,11 @@ class Metrics:
         self.store_errors = Counter("a2pm_store_errors", "failed operations of a shared store "
                                     "(the request went on without it)", ["store", "part"],
                                     registry=r)
+        self.localize_stages = Histogram("a2pm_localize_stage_seconds",
+                                         "time per localization stage", ["stage"],
+                                         buckets=_BUCKETS, registry=r)
+        self.localizations = Counter("a2pm_localizations", "localization queries answered, "
+                                     "by result", ["result"], registry=r)
         self._hits = self._lookups = 0
         Gauge("a2pm_cache_hit_ratio", "cached products found / looked up (since start)",
               registry=r).set_function(lambda: self._hits / self._lookups if self._lookups else 0.0)
@@ -57,6 +65,16 @@ class Metrics:
     def observe_stages(self, timings: dict) -> None:
         for stage, seconds in timings.items():
             self.stages.labels(stage=stage).observe(seconds)
+
+    def watch_maps(self, count) -> None:
+        """``a2pm_maps``: ``count()`` at each scrape."""
+        Gauge("a2pm_maps", "localization maps in the maps dir",
+              registry=self.registry).set_function(count)
+
+    def observe_localize(self, timings: dict, localized: bool) -> None:
+        for stage, seconds in timings.items():
+            self.localize_stages.labels(stage=stage).observe(seconds)
+        self.localizations.labels(result="localized" if localized else "not_localized").inc()
 
     def observe_cache(self, hits: dict) -> None:
         for product, hit in hits.items():

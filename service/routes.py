@@ -1,5 +1,6 @@
 """The HTTP routes: ``/v1/match`` (also ``/match``, the same handler), ``/v1/images``,
-``/v1/info``, ``/livez``, ``/readyz``, ``/metrics``.
+``/v1/maps`` (and ``/v1/maps/{id}``), ``/v1/localize``, ``/v1/info``, ``/livez``,
+``/readyz``, ``/metrics``.
 
 Images come as multipart file fields (``image0``, ``image1``; ``image`` for an
 upload) or, in ``/v1/match``, as the id an upload returned (``image0_id``,
@@ -41,7 +42,7 @@ OPTIONS_SCHEMA_EXTRA = {"contentMediaType": "application/json",
 _ERRORS = {code: {"model": ErrorResponse, "description": what} for code, what in (
     (400, "bad input: an empty or missing image, a malformed form"),
     (401, "missing or wrong X-API-Key"),
-    (404, "unknown image id"),
+    (404, "unknown image id (or map id)"),
     (413, "body or image too large"),
     (415, "the bytes are not an image the decoder reads"),
     (422, "unknown or malformed option (the field and the allowed values are named)"),
@@ -59,10 +60,13 @@ def require_key(request: Request, key: str | None = Security(_key_header)) -> No
 
 
 def _finite(x):
+    """JSON-safe: a non-finite float becomes null (in lists and dicts too)."""
     if isinstance(x, float):
         return x if math.isfinite(x) else None
     if isinstance(x, (list, tuple)):
         return [_finite(v) for v in x]
+    if isinstance(x, dict):
+        return {k: _finite(v) for k, v in x.items()}
     return x
 
 
@@ -81,9 +85,9 @@ def json_depth(text: str) -> int:
     return deepest
 
 
-def _parse_options(text: str | None, settings) -> MatchOptions:
+def _parse_options(text: str | None, settings, model=MatchOptions):
     if text is None or not text.strip():
-        return MatchOptions()
+        return model()
     size = len(text.encode("utf-8", "surrogatepass"))
     if size > settings.max_options_bytes:
         raise InvalidOption(f"options is {size} bytes, more than the limit of "
@@ -100,13 +104,13 @@ def _parse_options(text: str | None, settings) -> MatchOptions:
         raise InvalidOption(f"options must be a JSON object, got {type(raw).__name__}",
                             field="options")
     try:
-        opts = MatchOptions.model_validate(raw)
+        opts = model.model_validate(raw)
     except ValidationError as exc:
         e = exc.errors()[0]
         name = ".".join(str(p) for p in e["loc"])
         if e["type"] == "extra_forbidden":
             raise InvalidOption(f"unknown option '{name}'; allowed: "
-                                f"{', '.join(MatchOptions.model_fields)}",
+                                f"{', '.join(model.model_fields)}",
                                 field=f"options.{name}") from None
         msg = e["msg"].removeprefix("Value error, ")
         raise InvalidOption(f"options.{name}: {msg}", field=f"options.{name}") from None
@@ -260,7 +264,8 @@ def limits(s) -> dict:
             "max_form_files": s.max_form_files, "max_form_fields": s.max_form_fields,
             "deadline_s": s.deadline_s, "queue_size": s.queue_size, "workers": s.workers,
             "capacity": s.workers + s.queue_size, "retry_after_s": s.retry_after_s,
-            "image_store_bytes": s.image_store_bytes}
+            "image_store_bytes": s.image_store_bytes, "max_map_bytes": s.max_map_bytes,
+            "loaded_maps": s.loaded_maps}
 
 
 @router.get("/v1/info", response_model=InfoResponse, responses={401: _ERRORS[401]},

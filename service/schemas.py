@@ -16,7 +16,8 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator
 from a2pm.area_matchers import available_area_matchers
 from a2pm.point_matchers import available_matchers
 
-__all__ = ["MatchOptions", "MatchResponse", "ImageResponse", "InfoResponse", "ErrorResponse",
+__all__ = ["MatchOptions", "MatchResponse", "LocalizeOptions", "LocalizeResponse", "MapOut",
+           "MapsResponse", "MapUploadResponse", "ImageResponse", "InfoResponse", "ErrorResponse",
            "HealthResponse", "MATCHERS", "AREAS", "COORDINATES"]
 
 MATCHERS = tuple(available_matchers())
@@ -123,6 +124,9 @@ class ErrorDetail(BaseModel):
                                   "not_ready, deadline_exceeded, worker_died, internal_error, ...")
     message: str = Field(description="what was wrong and what is allowed")
     field: str | None = Field(None, description="the form field or option it is about")
+    reason: str | None = Field(None, description="code invalid_archive: why the map archive was "
+                                                 "refused (corrupt, truncated, unsafe_path, link, "
+                                                 "oversize, not_a_map, checksum, exists)")
 
 
 class ErrorResponse(BaseModel):
@@ -229,3 +233,93 @@ class HealthResponse(BaseModel):
     draining: bool = False
     engine: str | None = None
     detail: str | None = None
+
+
+# ----------------------------------------------------------------------------- localization
+
+class LocalizeOptions(BaseModel):
+    """The ``options`` form field of ``POST /v1/localize``: a JSON object, every key optional
+    (defaults: :data:`a2pm.localize.default_conf`, the map's matcher, size and matcher settings)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    K: list[list[float]] | None = Field(None, description="3x3 intrinsics of the query, in its "
+                                                          "pixels as sent; without it EXIF's focal "
+                                                          "length, else estimated with the pose")
+    k: int | None = Field(None, ge=1, le=100, description="database images retrieved and matched "
+                                                          "(default 5)")
+    covisibility: int | None = Field(None, ge=0, le=100,
+                                     description="more database images, by covisibility with "
+                                                 "the retrieved ones (default 0)")
+    area: AreaName | None = Field(None, description="area method of the query-database matching "
+                                                    "(default 'none')")
+    matcher: MatcherName | None = Field(None, description="point matcher; default: the map's")
+    size: int | None = Field(None, ge=32, le=4096, description="point-matcher input size (px); "
+                                                             "default: the map's")
+    max_matches: int | None = Field(None, ge=1, description="matches kept per database image")
+    max_keypoints: int | None = Field(None, ge=16, le=32768,
+                                      description="keypoints per image of the point matcher")
+    min_inliers: int | None = Field(None, ge=4, le=100000,
+                                    description="inliers needed to answer localized (default 15)")
+    max_error_px: float | None = Field(None, gt=0, le=100,
+                                       description="RANSAC reprojection threshold (px, default 12)")
+    timeout_s: float | None = Field(None, gt=0, le=3600, description="this request's deadline "
+                                    "(s, queue wait included; 504 past it), at most the service's")
+
+    @field_validator("K")
+    @classmethod
+    def _k(cls, v):
+        return _check_K(v, "K")
+
+
+class CamFromWorld(BaseModel):
+    R: list[list[float]] = Field(description="3x3 rotation: x_cam = R X + t, X in the map's frame")
+    t: list[float] = Field(description="translation (the map's units)")
+    qvec: list[float] = Field(description="R as a unit quaternion (w, x, y, z), w >= 0 (COLMAP)")
+
+
+class LocalizeResponse(BaseModel):
+    localized: bool
+    reason: str | None = Field(None, description="why not localized (too few matches, "
+                                                 "correspondences or inliers)")
+    map: str = Field(description="the map's id")
+    checksum: str = Field(description="the map version's checksum (sha256 of its map.json)")
+    cam_from_world: CamFromWorld | None = None
+    inliers: int = Field(description="inlier 2D-3D correspondences of the pose")
+    n_correspondences: int
+    model: int | None = Field(None, description="the map's reconstruction the pose is in")
+    intrinsics_source: Literal["request", "exif", "inferred"]
+    K: list[list[float]] = Field(description="the intrinsics used (refined when inferred)")
+    retrieved: list[dict[str, Any]] = Field(description="database images matched: name, score")
+    db_images: list[dict[str, Any]] = Field(description="per matched database image: name, "
+                                                        "matches, correspondences, inliers")
+    image: ImageMeta
+    timings: dict[str, float] = Field(description="seconds: decode, queue, load (the map "
+                                                  "loaded / warmed on this worker, 0 when it "
+                                                  "was), features, retrieval, matching, "
+                                                  "correspondences, pose, total")
+    settings: dict[str, Any] = Field(description="the localization settings used")
+    worker_pid: int | None = None
+
+
+class MapOut(BaseModel):
+    id: str
+    checksum: str = Field(description="sha256 of the map's map.json (which lists every "
+                                      "file's sha256)")
+    images: int = Field(description="database images")
+    reconstructions: list[dict[str, Any]] = Field(description="id, n_images, n_points3d, "
+                                                              "mean_reprojection_error_px")
+    matcher: str | None = Field(None, description="the matcher the map was built with")
+    size: int | None = None
+    settings: dict[str, Any] = Field(description="what the map was built with")
+    created: str | None = None
+    bytes: int = Field(description="the map's files together")
+
+
+class MapsResponse(BaseModel):
+    maps: list[MapOut]
+
+
+class MapUploadResponse(MapOut):
+    replaced: bool = Field(description="a map with this id was there and is replaced")
+    seconds: float

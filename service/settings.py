@@ -73,6 +73,19 @@ class Settings(BaseSettings):
     image_store_bytes: int = Field(1024 * 2 ** 20, ge=0,
                                    description="choice: decoded uploaded images kept in memory "
                                                "(LRU by bytes; 1 GiB ~ 1000 VGA RGB images)")
+    maps_dir: Path | None = Field(None, description="localization maps (one folder per map id, "
+                                                    "as a2pm map unpack writes it), read at start "
+                                                    "and where POST /v1/maps puts uploads; default "
+                                                    "<cache_dir>/maps. With the Ray engine on "
+                                                    "several machines: shared storage")
+    max_map_bytes: int = Field(2 * 2 ** 30, ge=1024,
+                               description="choice: a map archive uploaded with POST /v1/maps "
+                                           "(413); ~1000 images at 1536 px with their features "
+                                           "pack to ~2.5 GB, so 2 GiB holds ~800")
+    loaded_maps: int = Field(4, ge=1, le=256,
+                             description="choice: maps a worker (replica) keeps loaded at once, "
+                                         "least recently used out; a fountain-sized map takes "
+                                         "~100 MB once its images are decoded")
     device: str = Field("auto", description="torch device of the workers: auto, cpu, cuda[:N]")
     area: Literal["dmesa", "mesa", "none"] = Field(
         "none", description="default area method (Pipeline.default_conf: the best measured at "
@@ -119,6 +132,10 @@ class Settings(BaseSettings):
     def resolved_cache_dir(self) -> Path:
         from a2pm.cache import default_cache_dir
         return Path(self.cache_dir).expanduser() if self.cache_dir else default_cache_dir()
+
+    def resolved_maps_dir(self) -> Path:
+        return Path(self.maps_dir).expanduser() if self.maps_dir else \
+            self.resolved_cache_dir() / "maps"
 
     def torch_threads(self) -> int:
         """Threads per worker so that N workers share the cores instead of fighting over them."""

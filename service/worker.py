@@ -4,7 +4,8 @@ Started by :class:`service.pool.WorkerPool` with the ``spawn`` context.  It talk
 over one duplex pipe: it sends ``("ready", info)`` once warmed up, then answers
 each job ``(op, payload)`` with ``("ok", result)`` or ``("error", error dict)``.
 Jobs: ``match`` (two decoded images + options), ``prepare`` (one image's cached
-products for an area method), ``stop``; :func:`build_pipeline` and :func:`run_job` are
+products for an area method), ``localize`` (one query in a map: :mod:`service.localizers`),
+``stop``; :func:`build_pipeline` and :func:`run_job` are
 also what a replica of the Ray engine runs (:mod:`service.ray.deployments`).  Images arrive as uint8 numpy arrays
 (HxW or HxWx3 RGB); every coordinate sent back is in their pixels.
 """
@@ -151,6 +152,9 @@ def run_job(pipeline, op: str, payload) -> tuple[str, dict]:
             out = _run_match(pipeline, payload)
         elif op == "prepare":
             out = _run_prepare(pipeline, payload)
+        elif op == "localize":
+            from .localizers import run_localize
+            out = run_localize(pipeline, payload, int(payload.get("loaded_maps", 4)))
         else:
             return ("error", {"code": "internal_error", "message": f"unknown job {op!r}",
                               "field": None, "status": 500})

@@ -20,7 +20,8 @@ import numpy as np
 
 from ._errors import TransportError, error_from_response
 from ._images import to_bytes
-from ._types import ImageRef, MatchResult
+from ._maps import pack_map
+from ._types import ImageRef, LocalizeResult, MapInfo, MatchResult
 
 __all__ = ["BaseClient", "Client", "AsyncClient", "DEFAULT_TIMEOUT"]
 
@@ -65,6 +66,46 @@ class BaseClient:
             data["options"] = json.dumps(options)
         return files, data
 
+    @staticmethod
+    def _localize_form(image, map: str, K, options: dict):
+        """The form of ``POST /v1/localize`` (None options left out: the map's defaults)."""
+        opts = {k: v for k, v in {**options, "K": _matrix(K)}.items() if v is not None}
+        data = {"map": map}
+        files = {}
+        if isinstance(image, ImageRef):
+            data["image_id"] = image.id
+        else:
+            name, blob = to_bytes(image)
+            files["image"] = (name, blob, "application/octet-stream")
+        if opts:
+            data["options"] = json.dumps(opts)
+        return files, data
+
+    @staticmethod
+    def _archive(path):
+        """(archive path, whether it is a temporary one): a map folder is packed here."""
+        import pathlib
+        path = pathlib.Path(path)
+        if path.is_dir():
+            return pack_map(path), True
+        if not path.is_file():
+            raise FileNotFoundError(f"no map archive or map folder at {path}")
+        return path, False
+
+    @staticmethod
+    def _map_form(f, name: str, id: str | None, replace: bool):
+        data = {"replace": "true" if replace else "false"}
+        if id is not None:
+            data["id"] = id
+        return {"archive": (name, f, "application/gzip")}, data
+
+    @staticmethod
+    def _default_id(path, packed: bool) -> str | None:
+        """A folder's name is its map's id unless one is given (the archive's folder is
+        the service's default for an archive)."""
+        import pathlib
+        return pathlib.Path(path).resolve().name if packed else None
+
     def _delay(self, attempt: int, response: httpx.Response | None) -> float:
         if response is not None and response.headers.get("Retry-After"):
             try:
@@ -101,9 +142,11 @@ class Client(BaseClient):
     def close(self) -> None:
         self._http.close()
 
-    def _request(self, method: str, path: str, **kwargs) -> dict:
+    def _request(self, method: str, path: str, rewind=(), **kwargs) -> dict:
         attempt = 0
         while True:
+            for f in rewind:  # a file sent again on a retry is sent from its start
+                f.seek(0)
             try:
                 response = self._http.request(method, path, **kwargs)
             except httpx.TransportError as exc:
@@ -130,6 +173,44 @@ class Client(BaseClient):
 
     def info(self) -> dict:
         return self._request("GET", "/v1/info")
+
+    # -- localization
+    def upload_map(self, path, id: str | None = None, replace: bool = True) -> MapInfo:
+        """Upload a map: a packed archive (``a2pm map pack``) or a map folder, checked against
+        its manifest and packed here on the fly (into a temporary file, removed after).
+        ``id``: the map's id (default: the folder's name; for an archive, its folder's);
+        ``replace``: replace a map with this id (else the service answers 409)."""
+        archive, packed = self._archive(path)
+        id = id if id is not None else self._default_id(path, packed)
+        try:
+            with open(archive, "rb") as f:
+                files, data = self._map_form(f, archive.name, id, replace)
+                return MapInfo.from_json(self._request("POST", "/v1/maps", rewind=(f,),
+                                                       files=files, data=data))
+        finally:
+            if packed:
+                archive.unlink(missing_ok=True)
+
+    def maps(self) -> list[MapInfo]:
+        """The service's maps."""
+        return [MapInfo.from_json(m) for m in self._request("GET", "/v1/maps")["maps"]]
+
+    def get_map(self, id: str) -> MapInfo:
+        return MapInfo.from_json(self._request("GET", f"/v1/maps/{id}"))
+
+    def delete_map(self, id: str) -> MapInfo:
+        """Delete map ``id`` (NotFound when there is none); returns what it was."""
+        return MapInfo.from_json(self._request("DELETE", f"/v1/maps/{id}"))
+
+    def localize(self, image, map: str, *, K=None, k: int | None = None,
+                 **options) -> LocalizeResult:
+        """Localize ``image`` (a path, bytes, an array or an :class:`ImageRef`) in the map
+        ``map``; ``K``: its 3x3 intrinsics (else EXIF's, else estimated); ``k``: database
+        images retrieved; ``options``: area, matcher, size, max_matches, max_keypoints,
+        min_inliers, max_error_px, covisibility, timeout_s (LocalizeOptions)."""
+        files, data = self._localize_form(image, map, K, {"k": k, **options})
+        return LocalizeResult.from_json(self._request("POST", "/v1/localize", files=files,
+                                                      data=data))
 
     def ready(self) -> bool:
         try:
@@ -232,9 +313,11 @@ class AsyncClient(BaseClient):
     async def aclose(self) -> None:
         await self._http.aclose()
 
-    async def _request(self, method: str, path: str, **kwargs) -> dict:
+    async def _request(self, method: str, path: str, rewind=(), **kwargs) -> dict:
         attempt = 0
         while True:
+            for f in rewind:
+                f.seek(0)
             try:
                 response = await self._http.request(method, path, **kwargs)
             except httpx.TransportError as exc:
@@ -259,6 +342,34 @@ class AsyncClient(BaseClient):
 
     async def info(self) -> dict:
         return await self._request("GET", "/v1/info")
+
+    # -- localization (as on Client)
+    async def upload_map(self, path, id: str | None = None, replace: bool = True) -> MapInfo:
+        archive, packed = await asyncio.to_thread(self._archive, path)  # packing reads files
+        id = id if id is not None else self._default_id(path, packed)
+        try:
+            with open(archive, "rb") as f:
+                files, data = self._map_form(f, archive.name, id, replace)
+                return MapInfo.from_json(await self._request("POST", "/v1/maps", rewind=(f,),
+                                                             files=files, data=data))
+        finally:
+            if packed:
+                archive.unlink(missing_ok=True)
+
+    async def maps(self) -> list[MapInfo]:
+        return [MapInfo.from_json(m) for m in (await self._request("GET", "/v1/maps"))["maps"]]
+
+    async def get_map(self, id: str) -> MapInfo:
+        return MapInfo.from_json(await self._request("GET", f"/v1/maps/{id}"))
+
+    async def delete_map(self, id: str) -> MapInfo:
+        return MapInfo.from_json(await self._request("DELETE", f"/v1/maps/{id}"))
+
+    async def localize(self, image, map: str, *, K=None, k: int | None = None,
+                       **options) -> LocalizeResult:
+        files, data = self._localize_form(image, map, K, {"k": k, **options})
+        return LocalizeResult.from_json(await self._request("POST", "/v1/localize",
+                                                            files=files, data=data))
 
     async def ready(self) -> bool:
         try:

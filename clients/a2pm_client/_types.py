@@ -11,7 +11,7 @@ from typing import Optional
 
 import numpy as np
 
-__all__ = ["ImageRef", "Area", "Pose", "MatchResult"]
+__all__ = ["ImageRef", "Area", "Pose", "MatchResult", "MapInfo", "LocalizeResult"]
 
 
 @dataclass(frozen=True)
@@ -102,3 +102,72 @@ class MatchResult:
                    areas, pose, ImageRef.from_json(d["image0"]), ImageRef.from_json(d["image1"]),
                    bool(d.get("fallback_used")), int(d.get("n_area_pairs", 0)), dict(d.get("timings", {})),
                    dict(d.get("cache_hits", {})), dict(d.get("settings", {})), dict(d.get("versions", {})), d)
+
+
+@dataclass(frozen=True)
+class MapInfo:
+    """A map of the service (``GET /v1/maps``): ``id``, ``checksum`` (sha256 of its map.json),
+    ``images`` (database images), ``reconstructions``, ``matcher``, ``size``, ``settings``."""
+
+    id: str
+    checksum: str
+    images: int
+    reconstructions: tuple = ()
+    matcher: Optional[str] = None
+    size: Optional[int] = None
+    settings: dict = field(default_factory=dict)
+    created: Optional[str] = None
+    bytes: int = 0
+    replaced: Optional[bool] = None  # upload_map: a map with this id was replaced
+
+    @classmethod
+    def from_json(cls, d: dict) -> "MapInfo":
+        return cls(d["id"], d["checksum"], int(d["images"]), tuple(d.get("reconstructions", ())),
+                   d.get("matcher"), d.get("size"), dict(d.get("settings") or {}),
+                   d.get("created"), int(d.get("bytes", 0)), d.get("replaced"))
+
+
+@dataclass(frozen=True)
+class LocalizeResult:
+    """``POST /v1/localize``'s answer.  ``localized``: whether a pose was found (else
+    ``reason`` says why, and ``R``, ``t``, ``qvec`` are None).  ``R`` (3x3), ``t`` (3):
+    x_cam = R X + t, X in the map's frame; ``qvec``: R as (w, x, y, z); ``inliers``: the
+    pose's inlier 2D-3D correspondences; ``K``: the intrinsics used; ``intrinsics_source``:
+    request, exif or inferred."""
+
+    localized: bool
+    reason: Optional[str]
+    R: Optional[np.ndarray]
+    t: Optional[np.ndarray]
+    qvec: Optional[np.ndarray]
+    inliers: int
+    n_correspondences: int
+    model: Optional[int]
+    K: np.ndarray
+    intrinsics_source: str
+    map: str
+    checksum: str
+    db_images: tuple = ()
+    retrieved: tuple = ()
+    timings: dict = field(default_factory=dict)
+    settings: dict = field(default_factory=dict)
+    raw: dict = field(default_factory=dict, repr=False)
+
+    @property
+    def center(self) -> Optional[np.ndarray]:
+        """The camera centre in the map's frame (-R^T t), or None."""
+        return None if self.R is None else -self.R.T @ self.t
+
+    @classmethod
+    def from_json(cls, d: dict) -> "LocalizeResult":
+        pose = d.get("cam_from_world") or {}
+
+        def arr(key, shape):
+            return None if pose.get(key) is None else \
+                np.asarray(pose[key], dtype=np.float64).reshape(shape)
+        return cls(bool(d["localized"]), d.get("reason"), arr("R", (3, 3)), arr("t", (3,)),
+                   arr("qvec", (4,)), int(d.get("inliers", 0)), int(d.get("n_correspondences", 0)),
+                   d.get("model"), np.asarray(d["K"], dtype=np.float64).reshape(3, 3),
+                   d.get("intrinsics_source", ""), d.get("map", ""), d.get("checksum", ""),
+                   tuple(d.get("db_images") or ()), tuple(d.get("retrieved") or ()),
+                   dict(d.get("timings") or {}), dict(d.get("settings") or {}), d)

@@ -69,6 +69,11 @@ class Matcher:
     async def prepare(self, payload: dict):
         return await self._job("prepare", payload)
 
+    async def localize(self, payload: dict):
+        """One query in a map: the replica loads the map from the maps dir (the path the
+        ingress resolved: shared storage across machines) once and keeps it."""
+        return await self._job("localize", payload)
+
 
 @serve.deployment(name=INGRESS)
 @serve.ingress()
