@@ -19,6 +19,7 @@ from .errors import A2PMError
 __all__ = ["main", "build_parser"]
 
 COMMAND_MODULES = (
+    "a2pm.match_cli",  # a2pm match IMAGE0 IMAGE1 --viz out.png --json out.json (one pair)
     "a2pm.eval.cli",
     "a2pm.bench.cli",  # a2pm bench match, segment, pairs (the library's benchmarks)
     "a2pm.segmentation.cli",
