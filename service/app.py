@@ -197,9 +197,11 @@ def create_app(settings: Settings | None = None, start_pool: bool = True,
     app.openapi = openapi
 
     from .map_routes import router as map_router
+    from .page import router as page_router
     from .routes import router
     app.include_router(router)
     app.include_router(map_router)
+    app.include_router(page_router)  # the viewer page (/, /ui): no key, not in the schema
     app.add_middleware(Admission, engine=engine, paths=WORKER_ROUTES)
     app.add_middleware(BodyLimit, max_bytes=settings.max_body_bytes, paths={
         "/v1/maps": (settings.max_map_bytes + MAP_FORM_SLACK, "max_map_bytes")})
