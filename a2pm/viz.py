@@ -126,13 +126,13 @@ def _facts(view: dict, n: int, drawn: int) -> list[str]:
 
 def draw_match(image0: np.ndarray, image1: np.ndarray, result: Any,
                max_lines: int | None = 500, inliers_only: bool = False,
-               max_width: int = 1600) -> np.ndarray:
+               max_width: int = 1600, notes: list[str] | None = None) -> np.ndarray:
     """An RGB uint8 picture of ``result`` (a ``MatchResult`` or the ``/v1/match`` JSON)
     over ``image0`` | ``image1`` (gray or colour).  Both images are drawn at
     :func:`display_scale` (the canvas at most ``max_width`` wide), image 1 right of image 0,
     the shorter one padded below.  ``max_lines``: at most this many match lines, thinned
     evenly over the matches (None: all); ``inliers_only``: only the inliers' lines (when
-    there is an inlier mask)."""
+    there is an inlier mask); ``notes``: lines of text put first in the strip below."""
     view = match_view(result)
     s = display_scale(image0.shape, image1.shape, max_width)
     a, b = _panel(image0, s), _panel(image1, s)
@@ -175,7 +175,7 @@ def draw_match(image0: np.ndarray, image1: np.ndarray, result: Any,
             _dashed_rect(canvas, *_box_pts(box, s, off, img.shape[1], img.shape[0]),
                          colour, thick + (1 if r["kept"] else 0), style)
 
-    lines = _facts(view, len(p0), len(idx))
+    lines = list(notes or ()) + _facts(view, len(p0), len(idx))
     step = int(24 * font)
     strip = np.full((step * len(lines) + int(12 * font), canvas.shape[1], 3), _BG, np.uint8)
     for i, text in enumerate(lines):

@@ -147,7 +147,12 @@ def _localize(args) -> int:
             loc.warm(progress=not args.no_progress)
             bar = tqdm(todo, desc="a2pm localize", unit="query", disable=args.no_progress)
             for q in bar:
-                r = loc.localize(q.path, K=_query_K(q, cams))
+                if args.viz:
+                    from .viz import write_query
+                    r, image, results = loc.localize_matches(q.path, K=_query_K(q, cams))
+                    write_query(args.viz, q.name, image, r, results, loc.map)
+                else:
+                    r = loc.localize(q.path, K=_query_K(q, cams))
                 n_new += 1
                 if r["localized"]:
                     out.write(q.name, r)
@@ -272,4 +277,8 @@ def register(commands, bench) -> None:
                                              "file, resumable)")
     localize_flags(p)
     p.add_argument("--out", required=True, metavar="poses.txt")
+    p.add_argument("--viz", metavar="DIR",
+                   help="draw each query's matches to its database images: "
+                        "DIR/<query>/<retrieval rank>_<database image>.png (the queries "
+                        "localized in this run; a resumed run skips those already done)")
     p.set_defaults(func=_localize)

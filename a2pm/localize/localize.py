@@ -320,8 +320,16 @@ class Localizer:
         """
         return self._answer(self._query(image, K, exif))
 
-    def _query(self, image, K=None, exif=None) -> dict:
-        """Decode, intrinsics, retrieval and matching: everything before the 2D-3D step."""
+    def localize_matches(self, image, K=None, exif=None) -> tuple[dict, np.ndarray, dict]:
+        """:meth:`localize`'s answer, the decoded query image and, per matched database image
+        (by name), the pipeline's :class:`~a2pm.pipeline.MatchResult` of the query (image 0)
+        with it (image 1): what ``a2pm localize --viz`` draws."""
+        q = self._query(image, K, exif, keep=True)
+        return self._answer(q), q["image"], q["results"]
+
+    def _query(self, image, K=None, exif=None, keep: bool = False) -> dict:
+        """Decode, intrinsics, retrieval and matching: everything before the 2D-3D step
+        (``keep``: with the decoded query ``image`` and the whole match ``results`` too)."""
         from ..image_io import check_image, resize_longer
         timer = _Timer()
         t_all = time.perf_counter()
@@ -341,17 +349,18 @@ class Localizer:
             if c["covisibility"]:
                 names = widen(names, self.map.covisibility(), c["covisibility"])
             scores = dict(ranked)
-        matches = {}
+        results = {}
         with timer("matching"):
             for name in names:
-                r = self.pipeline.match(img, self.map.image(name), area=c["area"],
-                                        matcher=c["matcher"], size=c["size"],
-                                        matcher_conf=c["matcher_conf"] or None,
-                                        max_matches=c["max_matches"])
-                matches[name] = r.matches
-        return {"shape": img.shape, "K": K, "source": source, "names": names,
-                "retrieved": [{"name": n, "score": scores.get(n)} for n in names],
-                "matches": matches, "timer": timer, "t0": t_all}
+                results[name] = self.pipeline.match(img, self.map.image(name), area=c["area"],
+                                                    matcher=c["matcher"], size=c["size"],
+                                                    matcher_conf=c["matcher_conf"] or None,
+                                                    max_matches=c["max_matches"])
+        out = {"shape": img.shape, "K": K, "source": source, "names": names,
+               "retrieved": [{"name": n, "score": scores.get(n)} for n in names],
+               "matches": {n: r.matches for n, r in results.items()}, "timer": timer,
+               "t0": t_all}
+        return {**out, "results": results, "image": img} if keep else out
 
     def _answer(self, q: dict, radius_px: float | None = None,
                 max_error_px: float | None = None) -> dict:

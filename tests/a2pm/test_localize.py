@@ -14,6 +14,7 @@ import sys
 import tarfile
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 
@@ -22,6 +23,7 @@ from a2pm.cli import main as cli
 from a2pm.errors import ArchiveError, ConfigError, InputError
 from a2pm.geometry import rotation_error_deg
 from a2pm.localize import Localizer, Map, build, import_model, info, pack, unpack, verify
+from a2pm.localize.localize import RESULT_KEYS
 from a2pm.localize.files import ResultsWriter, read_queries, read_results
 from a2pm.localize.retrieval import RetrievalIndex, vlad, widen
 from a2pm.pipeline import Pipeline
@@ -246,6 +248,64 @@ def test_cli_localize_results_and_resume(built, images, fountain, tmp_path, caps
     assert sorted(again) == sorted(poses)
     for name in poses:
         np.testing.assert_allclose(again[name][1], poses[name][1], atol=1e-6)
+
+
+def _coloured(patch: np.ndarray) -> bool:
+    """Some pixel far from gray (the images are drawn gray: colour is what was drawn)."""
+    p = patch.reshape(-1, 3).astype(int)
+    return bool((p.max(axis=1) - p.min(axis=1) > 60).any())
+
+
+def test_viz_draws_each_database_image(localizer, images, truth, tmp_path):
+    from a2pm.localize.viz import write_query
+    from a2pm.viz import display_scale
+    name = "0003.jpg"
+    r, query, results = localizer.localize_matches(images / name, K=truth[name].K)
+    assert tuple(r) == RESULT_KEYS and r["localized"] and r["inliers"] >= 300
+    assert set(results) == {d["name"] for d in r["retrieved"]}
+    assert query.shape == (truth[name].height, truth[name].width, 3)
+    paths = write_query(tmp_path, name, query, r, results, localizer.map)
+    ranked = [d["name"] for d in r["retrieved"]]
+    assert [p.relative_to(tmp_path).as_posix() for p in paths] == \
+        [f"{name}/{k}_{db}.png" for k, db in enumerate(ranked, start=1)]
+    for path, db in zip(paths, ranked):
+        picture = cv2.cvtColor(cv2.imread(str(path), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+        image = localizer.map.image(db)
+        s = display_scale(query.shape, image.shape)
+        width = int(round(query.shape[1] * s)) + int(round(image.shape[1] * s))
+        assert picture.shape[1] == width
+        assert picture.shape[0] > int(round(max(query.shape[0], image.shape[0]) * s))  # text
+        m = results[db].matches
+        assert len(m) > 100
+        # a line ends at each drawn match, in the query (left) and the database image (right)
+        drawn = np.unique(np.linspace(0, len(m) - 1, 500).round().astype(int))
+        dx = int(round(query.shape[1] * s))
+        for i in drawn[::25]:
+            for (x, y), off in ((m.points0[i], 0), (m.points1[i], dx)):
+                u, v = int(round((x + 0.5) * s - 0.5)) + off, int(round((y + 0.5) * s - 0.5))
+                assert _coloured(picture[max(0, v - 1):v + 2, max(0, u - 1):u + 2]), (db, i)
+
+
+def test_cli_localize_viz(built, images, truth, tmp_path, capsys):
+    cam = truth["0005.jpg"]
+    K = cam.K
+    lst = tmp_path / "queries.txt"
+    lst.write_text(f"{images / '0005.jpg'} PINHOLE {cam.width} {cam.height} "
+                   f"{K[0, 0]} {K[1, 1]} {K[0, 2] + 0.5} {K[1, 2] + 0.5}\n")
+    viz = tmp_path / "viz"
+    assert cli(["localize", "--map", str(built), "--queries", str(lst), "--k", "2",
+                "--out", str(tmp_path / "poses.txt"), "--viz", str(viz), "--no-progress"]) == 0
+    assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["localized"] == 1
+    # the query's name as the list gives it (its path), without its root: one folder of pictures
+    (folder,) = {p.parent for p in viz.rglob("*.png")}
+    assert folder.name == "0005.jpg"
+    pictures = sorted(folder.glob("*.png"))
+    assert [p.name.split("_", 1)[0] for p in pictures] == ["1", "2"]
+    for p in pictures:
+        assert p.name.split("_", 1)[1].removesuffix(".png") in \
+            {"0000.jpg", "0002.jpg", "0004.jpg", "0006.jpg"}
+        img = cv2.imread(str(p), cv2.IMREAD_COLOR)
+        assert img is not None and img.shape[1] == 1600  # two 3072 px images, capped
 
 
 def test_query_list_with_cameras(images, truth, tmp_path):
