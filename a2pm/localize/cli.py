@@ -279,6 +279,6 @@ def register(commands, bench) -> None:
     p.add_argument("--out", required=True, metavar="poses.txt")
     p.add_argument("--viz", metavar="DIR",
                    help="draw each query's matches to its database images: "
-                        "DIR/<query>/<retrieval rank>_<database image>.png (the queries "
-                        "localized in this run; a resumed run skips those already done)")
+                        "DIR/<query>/<retrieval rank>_<database image>.png (every query "
+                        "this run tries, localized or not; a resumed run skips those done)")
     p.set_defaults(func=_localize)

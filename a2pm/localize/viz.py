@@ -1,7 +1,7 @@
 """Step 5 (for a person): pictures of a query's matches to its database images.
 
-``a2pm localize --viz DIR`` writes, for each query localized in that run, one PNG per
-database image it was matched with::
+``a2pm localize --viz DIR`` writes, for each query that run tries (localized or not), one
+PNG per database image it was matched with::
 
     DIR/<query name>/<rank>_<database image name>.png
 

@@ -244,15 +244,20 @@
     dl.append(dt, dd);
   }
 
+  // F's entries span orders of magnitude: small ones in exponent form
+  function num(v) {
+    return v === 0 || Math.abs(v) >= 1e-3 ? v.toFixed(4) : v.toExponential(3);
+  }
+
   function matrix(m) {
-    return m.map((r) => (Array.isArray(r) ? r : [r]).map((v) => v.toFixed(4)).join("  ")).join("\n");
+    return m.map((r) => (Array.isArray(r) ? r : [r]).map(num).join("  ")).join("\n");
   }
 
   function report(a) {
     const areas = a.areas || [];
     const kept = areas.filter((r) => r.kept).length;
     const screened = (a.screened_out || []).length;
-    $("areas-summary").textContent = areas.length || a.n_area_pairs
+    $("areas-summary").textContent = (a.settings || {}).area !== "none"
       ? `${kept} kept / ${areas.length} point-matched / ${a.n_area_pairs} found` +
         (a.screened_out ? ` / ${screened} screened out (dashed gray)` : "") +
         (a.fallback_used ? " \u00b7 none kept: whole-image matches" : "")

@@ -23,7 +23,9 @@ import pytest
 
 from service_helpers import start_server
 
-CHROMIUM, CHROMEDRIVER = "/usr/bin/chromium", "/usr/bin/chromedriver"
+# Debian's paths (A2PM_CHROMIUM / A2PM_CHROMEDRIVER name others)
+CHROMIUM = os.environ.get("A2PM_CHROMIUM", "/usr/bin/chromium")
+CHROMEDRIVER = os.environ.get("A2PM_CHROMEDRIVER", "/usr/bin/chromedriver")
 KEY = "ui-test-key"
 # choice: the fastest matcher with an area method that matters; size 320 (the areas and the
 # counts are what is checked, not accuracy)
