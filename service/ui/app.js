@@ -136,7 +136,7 @@
                          `image${side}`);
     }
     if (state.uploads.has(file)) return state.uploads.get(file);
-    setStatus(`uploading image ${side} (POST /v1/images) ...`);
+    setStatus("uploading (POST /v1/images) ...");
     const form = new FormData();
     form.append("image", file, file.name);
     const area = $("area").value;
@@ -190,7 +190,7 @@
     $("run").disabled = true;
     showError(null);
     try {
-      const ids = [await sideId(0), await sideId(1)];
+      const ids = await Promise.all([sideId(0), sideId(1)]);  // both at once: two workers
       const form = new FormData();
       form.append("image0_id", ids[0]);
       form.append("image1_id", ids[1]);

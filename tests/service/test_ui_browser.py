@@ -6,7 +6,8 @@ same requests.
 Debian's ``chromium`` and ``chromium-driver`` (``.ci/run`` installs them). Selenium is given
 both paths, and ``SE_MANAGER_PATH`` points at no file, so Selenium Manager (which would look
 for or download a driver) cannot run: a call to it would fail the test. Without the packages
-the tests fail under CI=true and are skipped elsewhere.
+the browser tests fail under CI=true and are skipped elsewhere (the page's routes are
+checked over HTTP either way).
 """
 
 from __future__ import annotations
@@ -48,11 +49,6 @@ def _browser_or_reason() -> str | None:
 
 @pytest.fixture(scope="module")
 def server(tmp_path_factory):
-    why = _browser_or_reason()
-    if why:
-        if os.environ.get("CI") == "true":
-            pytest.fail(why)
-        pytest.skip(why)
     s = start_server(tmp_path_factory, env={
         "A2PM_API_KEY": KEY, "A2PM_AREA": "none", "A2PM_MATCHER": MATCHER,
         "A2PM_WARMUP": "false"})
@@ -68,6 +64,11 @@ def http(server):
 
 @pytest.fixture(scope="module")
 def browser(server, tmp_path_factory):
+    why = _browser_or_reason()
+    if why:
+        if os.environ.get("CI") == "true":
+            pytest.fail(why)
+        pytest.skip(why)
     from selenium import webdriver
     from selenium.webdriver.chrome.service import Service
     root = tmp_path_factory.mktemp("chromium")
