@@ -103,7 +103,11 @@ class Cache(NullCache):
     the store in bytes (evicting least recently used entries, diskcache's soft
     bound: it culls a few entries per write once over the limit).
     ``lease_seconds`` bounds how long :meth:`get_or_compute` waits for another
-    process that is already computing the same key (0: never wait).
+    process that is already computing the same key (0: never wait, no lease).  The
+    lease itself expires after ``lease_ttl_seconds`` unless renewed: a heartbeat thread
+    renews the leases this process holds every third of that while their computation
+    runs, so a process that dies while computing (killed, out of memory) frees its key
+    within ``lease_ttl_seconds`` and a waiter then computes it.
     Store failures (a locked or damaged database, a full disk) are logged and
     count as misses: the cache is an optimisation, never a reason to fail.
     """
@@ -115,6 +119,7 @@ class Cache(NullCache):
                  memory_items: int = 128,  # choice: a few pairs' worth of images
                  memory_bytes: int = 256 * 2 ** 20,  # choice: feature maps can be large
                  lease_seconds: float = 120.0,  # choice: longer than one segmentation
+                 lease_ttl_seconds: float = 3.0,  # choice: a dead holder stalls others <= 3 s
                  poll_seconds: float = 0.05,
                  disk_min_file_size: int = 2 ** 15,  # diskcache default: smaller values inline
                  timeout: float = 30.0,
@@ -130,7 +135,7 @@ class Cache(NullCache):
                 raise ConfigError(f"{name} must be a non-negative integer, got {value!r}",
                                   field=name)
         for name, value in (("lease_seconds", lease_seconds), ("poll_seconds", poll_seconds),
-                            ("timeout", timeout)):
+                            ("timeout", timeout), ("lease_ttl_seconds", lease_ttl_seconds)):
             if not isinstance(value, (int, float)) or not np.isfinite(value) or value < 0:
                 raise ConfigError(f"{name} must be a non-negative number, got {value!r}",
                                   field=name)
@@ -139,6 +144,7 @@ class Cache(NullCache):
         self.memory_items = memory_items
         self.memory_bytes = memory_bytes
         self.lease_seconds = float(lease_seconds)
+        self.lease_ttl_seconds = float(lease_ttl_seconds) or 0.001
         self.poll_seconds = float(poll_seconds)
         self.disk_min_file_size = disk_min_file_size
         self.timeout = float(timeout)
@@ -149,6 +155,8 @@ class Cache(NullCache):
         self._memory_used = 0
         self._store = self._open()
         self._redis = self._open_redis()
+        self._held: dict[str, str] = {}
+        self._beating: threading.Thread | None = None
 
     @classmethod
     def disabled(cls) -> NullCache:
@@ -176,7 +184,7 @@ class Cache(NullCache):
     def __getstate__(self):
         return {k: getattr(self, k) for k in (
             "directory", "size_limit", "memory_items", "memory_bytes", "lease_seconds",
-            "poll_seconds", "disk_min_file_size", "timeout", "trusted_modules", "redis_url",
+            "lease_ttl_seconds", "poll_seconds", "disk_min_file_size", "timeout", "trusted_modules", "redis_url",
             "redis_ttl_s", "redis_timeout_s")}
 
     def __setstate__(self, state):
@@ -186,6 +194,8 @@ class Cache(NullCache):
         self._memory_used = 0
         self._store = self._open()
         self._redis = self._open_redis()
+        self._held = {}
+        self._beating = None
 
     # -- helpers
     def _count(self, name: str, n: int = 1) -> None:
@@ -302,16 +312,53 @@ class Cache(NullCache):
         if self.lease_seconds <= 0:
             return True
         if self._redis is not None:  # one lease for every node; the disk's if Redis is down
-            shared = self._redis.add(_LEASE_PREFIX + key, token, self.lease_seconds)
+            shared = self._redis.add(_LEASE_PREFIX + key, token, self.lease_ttl_seconds)
             if shared is not None:
-                return shared
+                return self._hold(key, token) if shared else False
         got = self._store_call("lease", self._store.add, _LEASE_PREFIX + key, token,
-                               expire=self.lease_seconds, retry=True)
-        return got is not False  # a broken store must not make everyone wait
+                               expire=self.lease_ttl_seconds, retry=True)
+        if got is False:
+            return False
+        return self._hold(key, token)  # a broken store must not make everyone wait
+
+    def _hold(self, key: str, token: str) -> bool:
+        """Renew the lease on ``key`` from now on (until :meth:`_release`)."""
+        with self._lock:
+            self._held[key] = token
+            if self._beating is None or not self._beating.is_alive():
+                self._beating = threading.Thread(target=self._heartbeat, daemon=True,
+                                                 name="a2pm-cache-lease")
+                self._beating.start()
+        return True
+
+    def _heartbeat(self) -> None:
+        """Every third of ``lease_ttl_seconds``: each lease held is renewed; ends when none is."""
+        while True:
+            time.sleep(self.lease_ttl_seconds / 3)
+            with self._lock:
+                held = dict(self._held)
+                if not held:
+                    self._beating = None
+                    return
+            for key, token in held.items():
+                self._renew(key, token)
+
+    def _renew(self, key: str, token: str) -> None:
+        if self._redis is not None:
+            self._redis.renew(_LEASE_PREFIX + key, token, self.lease_ttl_seconds)
+
+        def renew():
+            with self._store.transact(retry=True):
+                if self._store.get(_LEASE_PREFIX + key) == token:
+                    self._store.touch(_LEASE_PREFIX + key, expire=self.lease_ttl_seconds)
+        self._store_call("renew", renew)
 
     def _release(self, key: str, token: str) -> None:
         if self.lease_seconds <= 0:
             return
+        with self._lock:
+            if self._held.get(key) == token:
+                del self._held[key]
         if self._redis is not None:
             self._redis.release(_LEASE_PREFIX + key, token)
 

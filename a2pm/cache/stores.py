@@ -53,7 +53,8 @@ class _BytesOnlyDisk(diskcache.Disk):
 
 class RedisStore:
     """Blobs in a Redis shared by every process and node: ``get`` / ``set`` with a TTL,
-    ``delete``, and leases (``add``: SET NX EX; ``release``: delete if still ours).
+    ``delete``, and leases (``add``: SET NX PX; ``renew``: PEXPIRE if still ours; ``release``:
+    delete if still ours).
 
     Never raises for Redis: an operation that fails (refused, reset, no answer within
     ``timeout_s``; redis-py's own retries are off) is logged, passed to ``on_error`` and
@@ -85,6 +86,9 @@ class RedisStore:
         self._release_script = self._client.register_script(
             "if redis.call('get', KEYS[1]) == ARGV[1] then "
             "return redis.call('del', KEYS[1]) else return 0 end")
+        self._renew_script = self._client.register_script(
+            "if redis.call('get', KEYS[1]) == ARGV[1] then "
+            "return redis.call('pexpire', KEYS[1], ARGV[2]) else return 0 end")
 
     def __getstate__(self):
         return {k: getattr(self, k) for k in ("url", "prefix", "ttl_s", "timeout_s", "retry_s")}
@@ -129,6 +133,11 @@ class RedisStore:
 
     def release(self, key: str, token: str) -> None:
         self._call("release", self._release_script, keys=[self.prefix + key], args=[token])
+
+    def renew(self, key: str, token: str, ttl_s: float) -> None:
+        """The lease's expiry set to ``ttl_s`` from now, if it is still ``token``'s."""
+        self._call("renew", self._renew_script, keys=[self.prefix + key],
+                   args=[token, max(1, int(ttl_s * 1000))])
 
     def ping(self) -> bool:
         return self._call("ping", self._client.ping) is True

@@ -362,3 +362,60 @@ def test_two_processes_fill_the_same_key(tmp_path, lease_seconds):
     assert cache.check() == {"valid": 1, "dropped": 0}
     assert np.array_equal(cache.get(key)["boxes"], want)
     cache.close()
+
+
+# ------------------------------------------------------------------ the lease's heartbeat
+
+def _compute_in_child(cache: Cache, key: str, out: str, seconds: float) -> None:
+    def compute():
+        (Path(out) / "computing").write_text("1")
+        time.sleep(seconds)
+        return _expected(7)
+    cache.get_or_compute(key, compute)
+
+
+def _wait_for_file(path: Path, timeout: float = 120.0) -> None:
+    end = time.monotonic() + timeout
+    while not path.exists():
+        assert time.monotonic() < end, f"{path} never appeared"
+        time.sleep(0.02)
+
+
+def _start_holder(tmp_path, seconds: float, ttl: float):
+    ctx = mp.get_context("spawn")
+    out = tmp_path / "out"
+    out.mkdir()
+    cache = Cache(tmp_path / "store", lease_seconds=120, lease_ttl_seconds=ttl, poll_seconds=0.02)
+    key = content_key(np.zeros((8, 8), np.uint8), "lease", {"s": seconds}, "1")
+    proc = ctx.Process(target=_compute_in_child, args=(cache, key, str(out), seconds))
+    proc.start()
+    _wait_for_file(out / "computing")
+    return cache, key, proc
+
+
+def test_a_living_holder_keeps_its_lease_past_the_ttl(tmp_path):
+    # the child computes for 3 s, ten times the lease's 0.3 s: only its heartbeat keeps
+    # the lease, and a waiter gets the child's value instead of computing it again
+    cache, key, proc = _start_holder(tmp_path, seconds=3.0, ttl=0.3)
+    value, hit = cache.get_or_compute(key, lambda: _expected(1))
+    proc.join(60)
+    assert proc.exitcode == 0
+    assert hit and value["seed"] == 7
+    cache.close()
+
+
+def test_a_killed_holder_frees_its_key_within_the_ttl(tmp_path):
+    import os
+    import signal
+    cache, key, proc = _start_holder(tmp_path, seconds=600.0, ttl=1.0)
+    time.sleep(2.0)  # two ttls: the lease is still held (renewed), not expired
+    assert cache._store.get("lease:" + key) is not None
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.join(30)
+    t0 = time.monotonic()
+    value, hit = cache.get_or_compute(key, lambda: _expected(1))
+    waited = time.monotonic() - t0
+    assert not hit and value["seed"] == 1
+    assert waited < 1.0 + 5.0, waited  # the ttl (and polling), not lease_seconds' 120 s
+    assert cache.get(key)["seed"] == 1
+    cache.close()

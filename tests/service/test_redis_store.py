@@ -84,3 +84,24 @@ def test_a_redis_that_does_not_answer_costs_one_timeout(caches):
             assert c.get_or_compute(f"k-mute-{i}", lambda: i) == (i, False)
         assert time.monotonic() - t0 < 1.5
         assert c.counters()["redis_errors"] == 1
+
+
+def test_the_redis_lease_is_renewed_while_its_holder_computes(caches, redis_server):
+    import threading
+    # two caches on their own disks: only the Redis lease keeps b from computing too
+    a, b = caches("a", lease_ttl_seconds=0.3), caches("b", lease_ttl_seconds=0.3)
+    key = "k-lease-%d" % time.monotonic_ns()
+    started = threading.Event()
+
+    def slow():
+        started.set()
+        time.sleep(2.0)  # ~7 ttls: only the heartbeat keeps the lease
+        return {"who": np.array([1])}
+    holder = threading.Thread(target=a.get_or_compute, args=(key, slow))
+    holder.start()
+    started.wait(10)
+    time.sleep(1.0)
+    assert redis_server.client().pttl(f"a2pm:cache:lease:{key}") > 0  # renewed, not expired
+    value, hit = b.get_or_compute(key, lambda: {"who": np.array([2])})
+    holder.join(10)
+    assert hit and value["who"][0] == 1

@@ -110,7 +110,7 @@ def test_replica_killed_mid_request_fails_only_it(server, http):
         pytest.skip("a killed embedded worker: test_pool.py")
     # sift on 1920 x 1440 takes seconds on a replica's one thread: the kill lands inside it.
     # Each request has its own images: with the same ones the survivor would wait on the
-    # killed replica's cache lease of them (Cache.lease_seconds, 120 s) before computing them
+    # killed replica's cache lease of them (Cache.lease_ttl_seconds, 3 s) before computing them
     def files(seed):
         big = texture(1440, 1920, seed=seed)
         return {"image0": ("a.png", png(big)),
