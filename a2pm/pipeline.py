@@ -231,21 +231,30 @@ class Pipeline:
 
     def prepare(self, image: np.ndarray, area: str | None = None,
                 area_conf: Mapping[str, Any] | None = None, segmenter: str | None = None,
-                segmenter_conf: Mapping[str, Any] | None = None) -> dict[str, bool]:
-        """Compute (or find) everything cached per image for ``area``: its segmentation, the
-        area matcher's per-image products and, for a sparse default matcher, its features at
-        the default size.  Returns which were already cached."""
+                segmenter_conf: Mapping[str, Any] | None = None, matcher: str | None = None,
+                size: int | None = None, matcher_conf: Mapping[str, Any] | None = None,
+                timings: dict | None = None) -> dict[str, bool]:
+        """Compute (or find) everything a match with these settings caches per image: its
+        segmentation and area graph, the area matcher's per-image products and, for a
+        sparse matcher, its whole-image features at ``size`` (default: this pipeline's
+        matcher and size).  Returns which were already cached; ``timings`` (a dict) gets
+        the seconds per stage."""
         area = self.conf["area"] if area is None else area
         _check_area(area)
         image = check_image(image, "image")
-        # the point matcher's per-image features (sparse matchers), at the default size
-        hits = self._part("matcher", self.conf["matcher"], None).prepare(
-            resize_longer(image, self.conf["size"])[0])
-        if area == "none":
-            return hits
-        _, hit = self.segment(image, segmenter, segmenter_conf)
-        self._part("area", area, area_conf).prepare(image)
-        return {**hits, "segmentation": hit}
+        pm = self._part("matcher", matcher or self.conf["matcher"], matcher_conf)
+        am = None if area == "none" else self._part("area", area, area_conf)
+        before = pm.feature_stats["hits"]
+        graph, timer = self._per_image(image, am, pm, size or self.conf["size"], segmenter,
+                                       segmenter_conf)
+        if timings is not None:
+            timings.update(timer.timings)
+        hits = {}
+        if pm.per_image_features and self.cache.enabled:  # as PointMatcher.prepare reports
+            hits["features"] = pm.feature_stats["hits"] > before
+        if graph is not None:
+            hits["segmentation"] = graph[1]
+        return hits
 
     def graph(self, image: np.ndarray, segmenter=None, conf=None, timer: _Timer | None = None):
         """The area graph of one image and whether its segmentation was cached.  With a

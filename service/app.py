@@ -25,6 +25,7 @@ from a2pm.errors import A2PMError
 from .errors import ServiceError, error_body, from_library
 from .engine import Engine
 from .images import image_store
+from .prepare_split import SeenImages
 from .limits import Admission, BodyLimit
 from .maps import MapRegistry
 from .metrics import Metrics
@@ -140,6 +141,7 @@ def create_app(settings: Settings | None = None, start_pool: bool = True,
     app.state.settings = settings
     app.state.engine = engine
     app.state.metrics = metrics
+    app.state.seen = SeenImages()
     app.state.images = image_store(settings, on_error=lambda: metrics.store_error("images"))
     app.state.maps = MapRegistry(settings.resolved_maps_dir(), settings.max_map_bytes,
                                  grace_s=settings.deadline_s)

@@ -66,10 +66,18 @@ class Engine:
     async def shutdown(self, drain_s: float | None = None) -> None:
         raise NotImplementedError
 
-    async def run(self, op: str, payload, deadline: float, admitted: bool = False) -> dict:
+    async def run(self, op: str, payload, deadline: float, admitted: bool = False,
+                  worker=None) -> dict:
         """Run one job; returns its result dict or raises a ServiceError.  ``deadline``
-        is a ``time.monotonic()`` instant; ``admitted``: the caller holds a place already."""
+        is a ``time.monotonic()`` instant; ``admitted``: the caller holds a place already;
+        ``worker``: one of :meth:`reserve`'s places."""
         raise NotImplementedError
+
+    def reserve(self, n: int) -> list | None:
+        """``n`` idle workers (replicas) for the jobs of one request, each passed to one
+        :meth:`run` as ``worker``; None when fewer than ``n`` are idle
+        (:mod:`service.prepare_split`)."""
+        return None
 
     def describe(self) -> list[dict]:
         """One dict per worker / replica (``/v1/info``'s ``workers``)."""

@@ -44,6 +44,14 @@ class Metrics:
                                          buckets=_BUCKETS, registry=r)
         self.localizations = Counter("a2pm_localizations", "localization queries answered, "
                                      "by result", ["result"], registry=r)
+        self.jobs = Histogram("a2pm_job_seconds", "seconds a job ran on a worker (replica), by "
+                              "job (match, prepare) and worker index", ["job", "worker"],
+                              buckets=_BUCKETS, registry=r)
+        self.job_waits = Histogram("a2pm_job_wait_seconds", "seconds a job waited for a worker "
+                                   "(replica)", ["job"], buckets=_BUCKETS, registry=r)
+        self.splits = Counter("a2pm_prepare_split", "matches by how their images were prepared "
+                              "(split: on two workers at once; busy, seen, same, plain, off, "
+                              "fallback: by the match job)", ["decision"], registry=r)
         self._hits = self._lookups = 0
         Gauge("a2pm_cache_hit_ratio", "cached products found / looked up (since start)",
               registry=r).set_function(lambda: self._hits / self._lookups if self._lookups else 0.0)
@@ -65,6 +73,16 @@ class Metrics:
     def observe_stages(self, timings: dict) -> None:
         for stage, seconds in timings.items():
             self.stages.labels(stage=stage).observe(seconds)
+
+    def observe_jobs(self, jobs: list[dict], decision: str | None) -> None:
+        """The jobs of one request (:func:`service.prepare_split.job_record`) and, for a
+        match, how its images were prepared."""
+        for job in jobs:
+            name = job["job"].rstrip("01")
+            self.jobs.labels(job=name, worker=str(job["worker"])).observe(job["seconds"])
+            self.job_waits.labels(job=name).observe(job["queue"])
+        if decision is not None:
+            self.splits.labels(decision=decision).inc()
 
     def watch_maps(self, count) -> None:
         """``a2pm_maps``: ``count()`` at each scrape."""

@@ -236,20 +236,42 @@ class WorkerPool(Engine):
     def accepting(self) -> bool:
         return self._idle is not None
 
+    def reserve(self, n: int) -> list[_Worker] | None:
+        """``n`` idle workers taken at once for one request's jobs (each given to one
+        :meth:`run` as ``worker=``, which gives it back), or None when fewer are idle."""
+        if self._idle is None or self._idle.qsize() < n:
+            return None
+        taken = []
+        while len(taken) < n and not self._idle.empty():
+            w = self._idle.get_nowait()
+            if w.alive():
+                taken.append(w)
+            else:
+                self._replace_later(w)
+        if len(taken) < n:
+            for w in taken:
+                self._idle.put_nowait(w)
+            return None
+        return taken
+
     def overload_message(self) -> str:
         return (f"all {self.size} workers are busy and the queue of "
                 f"{self.settings.queue_size} is full; retry later")
 
-    async def run(self, op: str, payload, deadline: float, admitted: bool = False) -> dict:
+    async def run(self, op: str, payload, deadline: float, admitted: bool = False,
+                  worker: _Worker | None = None) -> dict:
         """Run one job on a worker; returns the worker's result dict or raises a ServiceError.
 
-        ``admitted``: the caller holds a place from :meth:`admit` already (it releases it)."""
+        ``admitted``: the caller holds a place from :meth:`admit` already (it releases it);
+        ``worker``: one of :meth:`reserve`'s, instead of the next idle one.  The result has
+        ``worker`` (its index) and ``queue_s`` (the wait for a worker) added."""
         if not admitted:
             refusal = self.admit()
             if refusal is not None:
                 raise refusal
+        t_wait = time.monotonic()
         try:
-            while True:
+            while worker is None:
                 remaining = deadline - time.monotonic()
                 try:
                     w = await asyncio.wait_for(self._idle.get(), max(remaining, 0.0))
@@ -257,8 +279,11 @@ class WorkerPool(Engine):
                     raise DeadlineExceeded(f"no worker became free within the deadline of "
                                            f"{self.settings.deadline_s:g} s") from None
                 if w.alive():
+                    worker = w
                     break
                 self._replace_later(w)  # died while idle: its slot restarts, try another
+            w = worker
+            queue_s = time.monotonic() - t_wait
             if deadline - time.monotonic() <= 0:
                 self._idle.put_nowait(w)
                 raise DeadlineExceeded(f"the deadline of {self.settings.deadline_s:g} s passed "
@@ -278,7 +303,7 @@ class WorkerPool(Engine):
             if not admitted:
                 self.release()
         if kind == "ok":
-            return data
+            return {**data, "worker": w.index, "queue_s": queue_s}
         if kind == "error":
             if data.get("traceback"):
                 log.error("worker job failed:\n%s", data["traceback"])

@@ -24,7 +24,8 @@ from pydantic import ValidationError
 from starlette.concurrency import run_in_threadpool
 
 from .errors import InvalidInput, InvalidOption, NotFound, NotReady, Unauthorized, error_body
-from .images import decode_upload
+from .images import decode_upload, image_id
+from .prepare_split import SeenImages, job_record, run_match
 from .metrics import CONTENT_TYPE_LATEST
 from .schemas import (AREAS, COORDINATES, MATCHERS, ErrorResponse, HealthResponse, ImageResponse,
                       InfoResponse, MatchOptions, MatchResponse)
@@ -190,21 +191,31 @@ async def match(request: Request,
                               "size": settings.size, "estimator": settings.estimator})
     a, id0 = await _image(request, image0, image0_id, "image0")
     b, id1 = await _image(request, image1, image1_id, "image1")
+    ids = (id0 or image_id(a), id1 or image_id(b))
     decode_s = time.monotonic() - t0
     t_submit = time.monotonic()
-    out = await request.app.state.engine.run("match", {"image0": a, "image1": b, "options": kwargs},
-                         _deadline(request, opts.timeout_s), admitted=_admitted(request))
+    out, jobs, decision = await run_match(
+        request.app.state.engine, {"image0": a, "image1": b, "options": kwargs},
+        _deadline(request, opts.timeout_s), _admitted(request), request.app.state.seen,
+        ids, settings.prepare_split)
     roundtrip = time.monotonic() - t_submit
     metrics = request.app.state.metrics
     timings = {k: float(v) for k, v in out["timings"].items()}
-    timings.update(decode=decode_s, queue=max(0.0, roundtrip - timings.get("pipeline", 0.0)))
+    prepare_s = roundtrip - jobs[-1]["queue"] - jobs[-1]["seconds"] if len(jobs) > 1 else 0.0
+    timings.update(decode=decode_s, queue=max(0.0, roundtrip - prepare_s
+                                              - timings.get("pipeline", 0.0)))
+    if len(jobs) > 1:
+        timings["prepare"] = max(0.0, prepare_s)
     metrics.observe_stages(timings)
+    metrics.observe_jobs(jobs, decision)
+    for job in jobs[:-1]:
+        metrics.observe_cache(job["cache_hits"])
     metrics.observe_cache(out["cache_hits"])
     metrics.observe_tiers(out.get("cache_tiers", {}))
     pose = out["pose"]
     mask = pose["inlier_mask"]
     body = {
-        "image0": _meta(a, id0), "image1": _meta(b, id1),
+        "image0": _meta(a, ids[0]), "image1": _meta(b, ids[1]),
         "matches": {"count": int(len(out["points0"])), "points0": out["points0"].tolist(),
                     "points1": out["points1"].tolist(), "confidence": out["confidence"].tolist()},
         "areas": [{"box0": _finite(list(map(float, r["box0"]))), "box1": _finite(list(map(float, r["box1"]))),
@@ -226,6 +237,8 @@ async def match(request: Request,
                               ("area_conf", kwargs["area_conf"]),
                               ("fusion_conf", kwargs["fusion_conf"])) if v is not None}},
         "versions": out["versions"], "worker_pid": out["pid"],
+        "jobs": jobs,
+        "prepare": decision,
     }
     timings["total"] = time.monotonic() - t0
     body["timings"] = timings
@@ -249,10 +262,16 @@ async def upload(request: Request,
     key = await run_in_threadpool(request.app.state.images.put, img)  # Redis: a round trip
     out = await request.app.state.engine.run("prepare", {"image": img, "area": area},
                                              _deadline(request), admitted=_admitted(request))
+    # a match with the defaults needs nothing more for this image
+    request.app.state.seen.add(SeenImages.key(key, {"area": area, "matcher": settings.matcher,
+                                                    "size": settings.size}))
     request.app.state.metrics.observe_cache(out["cache_hits"])
     request.app.state.metrics.observe_tiers(out.get("cache_tiers", {}))
+    job = job_record("prepare", out)
+    request.app.state.metrics.observe_jobs([job], None)
     return JSONResponse({**_meta(img, key), "area": area, "cache_hits": out["cache_hits"],
-                         "seconds": time.monotonic() - t0, "worker_pid": out.get("pid")})
+                         "seconds": time.monotonic() - t0, "worker_pid": out.get("pid"),
+                         "jobs": [job]})
 
 
 def limits(s) -> dict:

@@ -174,6 +174,19 @@ class PoseOut(BaseModel):
     inlier_mask: list[bool] | None = Field(None, description="per match, in the order of matches")
 
 
+class JobOut(BaseModel):
+    job: str = Field(description="prepare0 / prepare1 (one image's products, on its own worker), "
+                                 "prepare (an upload's), match")
+    worker: int | None = Field(None, description="index of the worker (replica) that ran it")
+    worker_pid: int | None = None
+    queue: float = Field(description="seconds it waited for a worker (replica)")
+    seconds: float = Field(description="seconds it ran")
+    started: float | None = Field(None, description="wall clock (Unix s) it started (prepare)")
+    ended: float | None = Field(None, description="wall clock (Unix s) it ended (prepare)")
+    stages: dict[str, float] = Field(description="seconds per stage in the job")
+    cache_hits: dict[str, bool] = Field(description="which products it found cached")
+
+
 class MatchResponse(BaseModel):
     image0: ImageMeta
     image1: ImageMeta
@@ -187,6 +200,10 @@ class MatchResponse(BaseModel):
     settings: dict[str, Any] = Field(description="the settings used")
     versions: dict[str, Any] = Field(description="code and model versions")
     worker_pid: int
+    jobs: list[JobOut] = Field(description="the jobs the request ran, the match last")
+    prepare: str = Field(description="how the images were prepared: split (each on its own "
+                                     "worker at once, then the match), or by the match job: "
+                                     "busy, seen, same, plain, off, fallback")
 
 
 class ImageResponse(ImageMeta):
@@ -195,6 +212,7 @@ class ImageResponse(ImageMeta):
     seconds: float
     worker_pid: int | None = Field(None, description="process id of the worker (replica) "
                                                      "that prepared the image")
+    jobs: list[JobOut] = Field(default_factory=list, description="the prepare job")
 
 
 class WorkerOut(BaseModel):

@@ -126,6 +126,10 @@ class Settings(BaseSettings):
     ray_max_ongoing_requests: int = Field(
         1, ge=1, description="choice: jobs a replica runs at once (one: its Pipeline uses its "
                              "cores for one match); queue_size is max_queued_requests")
+    prepare_split: bool = Field(
+        True, description="a pair of never-seen images (area dmesa / mesa) is prepared on two "
+                          "idle workers (replicas) at once, then matched; 0: one worker does "
+                          "both (service.prepare_split)")
     drain_s: float = Field(60.0, ge=0, description="choice: on shutdown, wait this long for in-flight work")
     log_level: str = Field("warning", description="uvicorn log level")
 

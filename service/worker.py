@@ -83,9 +83,16 @@ def _run_match(pipeline, payload: dict) -> dict:
 
 
 def _run_prepare(pipeline, payload: dict) -> dict:
-    t0 = time.perf_counter()
-    hits = pipeline.prepare(payload["image"], payload["area"])
-    return {"cache_hits": hits, "seconds": time.perf_counter() - t0}
+    """One image's per-image products (for an upload: the defaults; for a split match: the
+    request's matcher, size and confs); ``started`` / ``ended``: wall-clock instants (the
+    stages of the two images of a pair can be compared across processes)."""
+    started, t0 = time.time(), time.perf_counter()
+    timings: dict = {}
+    hits = pipeline.prepare(payload["image"], payload["area"], area_conf=payload.get("area_conf"),
+                            matcher=payload.get("matcher"), size=payload.get("size"),
+                            matcher_conf=payload.get("matcher_conf"), timings=timings)
+    return {"cache_hits": hits, "seconds": time.perf_counter() - t0, "timings": timings,
+            "started": started, "ended": time.time()}
 
 
 def setup_threads(threads: int) -> None:

@@ -114,7 +114,15 @@ class RayEngine(Engine):
             self._poller.cancel()
 
     # -- work
-    async def run(self, op: str, payload, deadline: float, admitted: bool = False) -> dict:
+    def reserve(self, n: int) -> list | None:
+        """``n`` places when this ingress sees ``n`` replica slots free (running replicas x
+        max_ongoing_requests, less its own jobs running); Serve's router then puts the
+        concurrent jobs on free replicas.  Other ingress replicas' jobs are not seen."""
+        free = self.ready_workers * self._per_replica - self.busy
+        return [None] * n if free >= n else None
+
+    async def run(self, op: str, payload, deadline: float, admitted: bool = False,
+                  worker=None) -> dict:
         from ray.exceptions import RayActorError, RayTaskError, WorkerCrashedError
         from ray.serve.exceptions import (BackPressureError, DeploymentUnavailableError,
                                           ReplicaUnavailableError, RequestCancelledError)
@@ -124,6 +132,7 @@ class RayEngine(Engine):
                 raise refusal
         response = None
         self.busy += 1
+        t_sent = time.monotonic()
         try:
             remaining = deadline - time.monotonic()
             if remaining <= 0:
@@ -153,10 +162,15 @@ class RayEngine(Engine):
                 self.release()
         if kind == "ok":
             self._versions = data.get("versions", self._versions)
+            index = None
             for r in self._replicas:
                 if r["pid"] == data.get("pid"):
                     r["jobs"] += 1
-            return data
+                    index = r["index"]
+            # Serve's queue is not seen from here: the round trip less the job's own time
+            ran = data.get("seconds", data.get("timings", {}).get("pipeline", 0.0))
+            return {**data, "worker": index,
+                    "queue_s": max(0.0, time.monotonic() - t_sent - float(ran or 0.0))}
         if kind == "error":
             raise from_library(data)
         raise Internal(f"unexpected answer {kind!r} from a replica")

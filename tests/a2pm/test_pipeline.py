@@ -9,7 +9,7 @@ from a2pm.cache import Cache
 from a2pm.errors import ConfigError, InputError
 from a2pm.fusion import AreaFusion
 from a2pm.geometry import pose_error_deg
-from a2pm.image_io import read_image
+from a2pm.image_io import read_image, resize_longer
 from a2pm.pipeline import Pipeline, match_whole
 from a2pm.point_matchers import get_matcher
 
@@ -99,12 +99,21 @@ def test_prepare_fills_the_per_image_caches(tmp_path, rgbd_pair):
     result = pipeline.match(a, b, area="dmesa", matcher="xfeat", size=480)
     assert result.cache_hits == {"segmentation0": True, "segmentation1": True}
     after = pipeline.cache.stats()
-    # descriptor maps were cached too: what was computed is XFeat's point features (the
-    # whole images' and the crops', stored by content as the sparse matchers' products) and
-    # each image's area graph and DMESA's area crops of each image (they need the graph,
-    # which prepare does not build)
-    extracted = pipeline._part("matcher", "xfeat", None).feature_stats["extractions"]
-    assert after["computes"] == before["computes"] + extracted + 2 + 2
+    # descriptor maps and area graphs were cached too: what was computed is XFeat's point
+    # features (the whole images' and the crops', stored by content as the sparse matchers'
+    # products) and DMESA's area crops of each image
+    xfeat = pipeline._part("matcher", "xfeat", None)
+    extracted = xfeat.feature_stats["extractions"]
+    assert after["computes"] == before["computes"] + extracted + 2
+    # prepared with the match's own matcher and size, the whole images' features are found
+    c, d = a[::-1].copy(), b[::-1].copy()
+    timings = {}
+    assert pipeline.prepare(c, "dmesa", matcher="xfeat", size=480, timings=timings) == {
+        "features": False, "segmentation": False}
+    assert {"segmentation", "area_graph", "area_matching", "point_matching"} <= set(timings)
+    stats = dict(xfeat.feature_stats)
+    xfeat.features(resize_longer(c, 480)[0])  # what the match looks up: found, not extracted
+    assert xfeat.feature_stats == {**stats, "hits": stats["hits"] + 1}
 
 
 def test_the_area_graph_is_cached_and_equals_a_fresh_build(tmp_path, rgbd_pair):

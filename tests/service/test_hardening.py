@@ -144,7 +144,7 @@ def test_post_match_is_the_same_handler_as_v1_match(http, files):
     b = http.post("/match", files=files, data={"options": json.dumps({"max_matches": 50})})
     assert a.status_code == b.status_code == 200
     ja, jb = a.json(), b.json()
-    for key in ("timings",):
+    for key in ("timings", "jobs"):  # seconds differ
         ja.pop(key), jb.pop(key)
     assert ja == jb
     err = error_of(http.post("/match", files={"image0": files["image0"]}), 400, "image1")
