@@ -27,6 +27,11 @@ def register(commands, bench) -> None:
                    help="ray: Ray Serve at each --replicas against the embedded pool (1 worker)")
     b.add_argument("--replicas", type=_replica_list, default=(1, 2),
                    help="engine ray: matcher replica counts, comma-separated (default 1,2)")
+    b.add_argument("--cold", action="store_true",
+                   help="never-seen pairs (no image shared between them) through a server with "
+                        "its defaults: cold / warm / plain seconds a pair, and the cold pairs "
+                        "with A2PM_PREPARE_SPLIT=0 (area default dmesa)")
+    b.add_argument("--pairs", type=positive_int, default=3, help="--cold: pairs measured")
     b.add_argument("--json", metavar="OUT")
     b.set_defaults(func=cmd_bench_service)
     _register_stress(bench)
@@ -34,7 +39,17 @@ def register(commands, bench) -> None:
 
 def cmd_bench_service(args) -> int:
     from .service import bench_service, bench_service_ray, print_report
-    if args.engine == "ray":
+    if args.cold:
+        from a2pm.errors import ConfigError
+
+        from .cold import bench_service_cold, print_cold_report
+        if args.engine != "embedded":
+            raise ConfigError("--cold measures the embedded pool; drop --engine ray",
+                              field="engine")
+        out = bench_service_cold(data=args.data, workers=args.workers, area=args.area,
+                                 matcher=args.matcher, size=args.size, n_pairs=args.pairs)
+        print_report = print_cold_report
+    elif args.engine == "ray":
         out = bench_service_ray(data=args.data, requests=args.requests, replicas=args.replicas,
                                 area=args.area, matcher=args.matcher, size=args.size)
     else:
