@@ -81,17 +81,21 @@ def job_record(name: str, out: dict) -> dict:
     return {"job": name, "worker": out.get("worker"), "worker_pid": out.get("pid"),
             "queue": float(out.get("queue_s") or 0.0),
             "seconds": float(out.get("seconds", out.get("timings", {}).get("pipeline", 0.0))),
+            "cpu": out.get("cpu_seconds"),
             "started": out.get("started"), "ended": out.get("ended"),
             "stages": {k: float(v) for k, v in out.get("timings", {}).items()},
             "cache_hits": dict(out.get("cache_hits", {}))}
 
 
 async def _prepare_both(engine, payload: dict, deadline: float, workers: list) -> list:
-    """The two prepare jobs at once; their results (or exceptions), both waited for."""
+    """The two prepare jobs at once; their results (or exceptions), both waited for.  Shielded:
+    a request cancelled meanwhile (the client went) still runs both, so each reserved worker
+    goes back to the pool."""
     prep = preparation(payload["options"])
-    jobs = [engine.run("prepare", {"image": payload[f"image{i}"], **prep}, deadline,
-                       admitted=True, worker=workers[i]) for i in (0, 1)]
-    return await asyncio.gather(*jobs, return_exceptions=True)
+    jobs = [asyncio.ensure_future(engine.run("prepare", {"image": payload[f"image{i}"], **prep},
+                                             deadline, admitted=True, worker=workers[i]))
+            for i in (0, 1)]
+    return await asyncio.shield(asyncio.gather(*jobs, return_exceptions=True))
 
 
 async def run_match(engine, payload: dict, deadline: float, admitted: bool, seen: SeenImages,

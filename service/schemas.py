@@ -181,6 +181,8 @@ class JobOut(BaseModel):
     worker_pid: int | None = None
     queue: float = Field(description="seconds it waited for a worker (replica)")
     seconds: float = Field(description="seconds it ran")
+    cpu: float | None = Field(None, description="CPU seconds of its worker process meanwhile "
+                                                "(on a loaded machine: what it would take alone)")
     started: float | None = Field(None, description="wall clock (Unix s) it started (prepare)")
     ended: float | None = Field(None, description="wall clock (Unix s) it ended (prepare)")
     stages: dict[str, float] = Field(description="seconds per stage in the job")

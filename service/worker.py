@@ -154,6 +154,7 @@ def run_job(pipeline, op: str, payload) -> tuple[str, dict]:
     from a2pm.errors import A2PMError
     counters = getattr(pipeline.cache, "counters", dict)
     before = counters()
+    cpu0 = time.process_time()
     try:
         if op == "match":
             out = _run_match(pipeline, payload)
@@ -173,6 +174,7 @@ def run_job(pipeline, op: str, payload) -> tuple[str, dict]:
     after = counters()
     out["cache_tiers"] = {k: after.get(k, 0) - before.get(k, 0) for k in TIER_COUNTERS}
     out["pid"] = os.getpid()
+    out["cpu_seconds"] = time.process_time() - cpu0  # this process's CPU (all its threads)
     return ("ok", out)
 
 

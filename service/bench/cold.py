@@ -5,17 +5,25 @@ every per-image product (segmentation, area graph, DMESA's dense maps, the match
 features) is computed in the request.  Steps, on pairs of one set that share no image
 (each measured pair is new to the server):
 
-1. ``a2pm serve`` with the default settings (``--workers``: the cores) and the area,
-   matcher and size asked, a fresh cache: each pair once (``cold``), then again
+Three servers run side by side, each with the default settings (``--workers``: the
+cores), the matcher and size asked and a fresh cache, and take the pairs in turn (pair
+1 on each, then pair 2 on each, ...: one request at a time, so that a machine whose load
+changes weighs on all three alike):
+
+1. ``split``: the area asked; each pair once (``cold``), and after all of them again
    (``warm``: everything cached).
-2. The same with ``A2PM_PREPARE_SPLIT=0`` (one worker prepares both images: the
-   behaviour before :mod:`service.prepare_split`), a fresh cache: ``cold_unsplit``.
-3. The same pairs with ``area="none"`` on a third server, a fresh cache: ``plain``
-   (never-seen too: its features are computed in the request).
+2. ``unsplit``: the same with ``A2PM_PREPARE_SPLIT=0`` (one worker prepares both
+   images: the behaviour before :mod:`service.prepare_split`): ``cold_unsplit``.
+3. ``plain``: ``area="none"`` (never seen either: its features are computed in the
+   request), then warm.
 
 Keys: ``cold_seconds_per_pair``, ``warm_seconds_per_pair``, ``plain_seconds_per_pair``
 (medians), ``cold_unsplit_seconds_per_pair``, ``cold_over_plain``, ``split_speedup``
-(unsplit / split), ``per_pair`` (every latency, the jobs' workers and the split
+(unsplit / split); the same from the jobs' CPU seconds on the critical path (the longer
+prepare job's plus the match job's: what a machine with a free core per worker would
+take, where the wall clock of a shared machine says little): ``cold_cpu_seconds_per_pair``,
+``cold_unsplit_cpu_seconds_per_pair``, ``plain_cpu_seconds_per_pair``,
+``cpu_cold_over_plain``, ``cpu_split_speedup``; ``per_pair`` (every latency, the jobs' workers and the split
 decision), and the keys of ``a2pm bench service`` that apply (``cold_s``, ``warm_s``,
 ``warm_over_cold``, ``startup_s``).  Latency is the caller's: upload, decode, queue,
 work, JSON.
@@ -23,6 +31,7 @@ work, JSON.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import tempfile
 import time
@@ -56,27 +65,39 @@ def _post(http, blob0: bytes, blob1: bytes, options: dict | None = None) -> dict
         raise RuntimeError(f"the service answered {r.status_code}: {r.text[:300]}")
     body = r.json()
     return {"seconds": seconds, "prepare": body.get("prepare"),
-            "jobs": [{k: j.get(k) for k in ("job", "worker", "worker_pid", "queue", "seconds")}
+            "jobs": [{k: j.get(k) for k in ("job", "worker", "worker_pid", "queue", "seconds",
+                                                   "cpu", "stages")}
                      for j in body.get("jobs", [])],
             "timings": {k: round(v, 4) for k, v in body["timings"].items()}}
 
 
-def _serve(blobs, env: dict, workers: int, log_path: Path, options: dict | None,
-           warm: bool) -> dict:
-    import httpx
-
+def _servers(stack, root: Path, env: dict, workers: int) -> dict:
     from ..launch import ServerProcess
+    extra = {"split": {}, "unsplit": {"A2PM_PREPARE_SPLIT": "0"}, "plain": {"A2PM_AREA": "none"}}
+    servers = {name: ServerProcess(workers=workers, log_path=root / f"{name}.log",
+                                   env={**env, **more, "A2PM_CACHE_DIR": str(root / name)})
+               for name, more in extra.items()}
     t0 = time.perf_counter()
-    with ServerProcess(workers=workers, env=env, log_path=log_path) as server:
-        startup = time.perf_counter() - t0
-        with httpx.Client(base_url=server.url, timeout=900) as http:
-            cold = [_post(http, a, b, options) for a, b in blobs]
-            again = [_post(http, a, b, options) for a, b in blobs] if warm else []
-    return {"startup_s": startup, "cold": cold, "warm": again}
+    for server in servers.values():
+        stack.callback(server.stop)
+        server.start()
+    return {"servers": servers, "startup_s": time.perf_counter() - t0}
 
 
 def _median(runs: list[dict]) -> float:
     return float(np.median([r["seconds"] for r in runs]))
+
+
+def _critical_cpu(run: dict) -> float:
+    """CPU seconds on a request's critical path: the longer prepare job's and the match
+    job's (what it would take with a free core per worker, less the transfers)."""
+    prep = [j["cpu"] or 0.0 for j in run["jobs"] if j["job"].startswith("prepare")]
+    match = [j["cpu"] or 0.0 for j in run["jobs"] if j["job"] == "match"]
+    return (max(prep) if prep else 0.0) + sum(match)
+
+
+def _median_cpu(runs: list[dict]) -> float:
+    return float(np.median([_critical_cpu(r) for r in runs]))
 
 
 def bench_service_cold(data: str | None = None, workers: int | None = None,
@@ -91,22 +112,32 @@ def bench_service_cold(data: str | None = None, workers: int | None = None,
     blobs = [(a.read_bytes(), b.read_bytes()) for a, b in pairs]
     out: dict = {"engine": "embedded", "workers": workers, "area": area, "matcher": matcher,
                  "size": size, "n_pairs": len(pairs), "pairs": [[a.name, b.name] for a, b in pairs]}
-    with tempfile.TemporaryDirectory(prefix="a2pm-bench-cold-") as scratch:
-        root = Path(scratch)
+    import httpx
+    runs = {name: {"cold": [], "warm": []} for name in ("split", "unsplit", "plain")}
+    with tempfile.TemporaryDirectory(prefix="a2pm-bench-cold-") as scratch, \
+            contextlib.ExitStack() as stack:
         env = {"A2PM_AREA": area, "A2PM_MATCHER": matcher, "A2PM_SIZE": str(size)}
-        runs = {}
-        for name, extra, options, warm in (
-                ("split", {}, None, True),
-                ("unsplit", {"A2PM_PREPARE_SPLIT": "0"}, None, False),
-                ("plain", {}, {"area": "none"}, True)):
-            runs[name] = _serve(blobs, {**env, **extra, "A2PM_CACHE_DIR": str(root / name)},
-                                workers, root / f"{name}.log", options, warm)
+        up = _servers(stack, Path(scratch), env, workers)
+        clients = {name: stack.enter_context(httpx.Client(base_url=server.url, timeout=900))
+                   for name, server in up["servers"].items()}
+        for passes in ("cold", "warm"):
+            for a, b in blobs:
+                for name, http in clients.items():
+                    if passes == "cold" or name != "unsplit":
+                        runs[name][passes].append(_post(http, a, b))
     split, unsplit, plain = runs["split"], runs["unsplit"], runs["plain"]
     out.update(cold_seconds_per_pair=_median(split["cold"]),
                warm_seconds_per_pair=_median(split["warm"]),
                plain_seconds_per_pair=_median(plain["cold"]),
                plain_warm_seconds_per_pair=_median(plain["warm"]),
                cold_unsplit_seconds_per_pair=_median(unsplit["cold"]))
+    out.update(cold_cpu_seconds_per_pair=_median_cpu(split["cold"]),
+               cold_unsplit_cpu_seconds_per_pair=_median_cpu(unsplit["cold"]),
+               plain_cpu_seconds_per_pair=_median_cpu(plain["cold"]))
+    out["cpu_cold_over_plain"] = (out["cold_cpu_seconds_per_pair"]
+                                  / out["plain_cpu_seconds_per_pair"])
+    out["cpu_split_speedup"] = (out["cold_unsplit_cpu_seconds_per_pair"]
+                                / out["cold_cpu_seconds_per_pair"])
     out["cold_over_plain"] = out["cold_seconds_per_pair"] / out["plain_seconds_per_pair"]
     out["cold_unsplit_over_plain"] = (out["cold_unsplit_seconds_per_pair"]
                                       / out["plain_seconds_per_pair"])
@@ -114,10 +145,10 @@ def bench_service_cold(data: str | None = None, workers: int | None = None,
     out["warm_over_plain_warm"] = (out["warm_seconds_per_pair"]
                                    / out["plain_warm_seconds_per_pair"])
     # the keys of a2pm bench service that apply
-    out.update(startup_s=split["startup_s"], cold_s=out["cold_seconds_per_pair"],
+    out.update(startup_s=up["startup_s"], cold_s=out["cold_seconds_per_pair"],
                warm_s=out["warm_seconds_per_pair"])
     out["warm_over_cold"] = out["warm_s"] / out["cold_s"]
-    out["per_pair"] = {name: {"cold": r["cold"], "warm": r["warm"]} for name, r in runs.items()}
+    out["per_pair"] = runs
     return out
 
 
@@ -137,3 +168,8 @@ def print_cold_report(out: dict) -> None:
           f"{out['warm_seconds_per_pair']:.2f} s, plain never-seen "
           f"{out['plain_seconds_per_pair']:.2f} s: cold / plain = {out['cold_over_plain']:.2f} "
           f"(target <= 3), unsplit / plain = {out['cold_unsplit_over_plain']:.2f}")
+    print(f"CPU seconds on the critical path (longer prepare job + match job): cold "
+          f"{out['cold_cpu_seconds_per_pair']:.2f} s, unsplit "
+          f"{out['cold_unsplit_cpu_seconds_per_pair']:.2f} s (x{out['cpu_split_speedup']:.2f}), "
+          f"plain {out['plain_cpu_seconds_per_pair']:.2f} s: cold / plain = "
+          f"{out['cpu_cold_over_plain']:.2f}")
