@@ -52,7 +52,7 @@ def preparation(options: dict) -> dict:
 class SeenImages:
     """Images whose products this process had a worker compute (an LRU of keys)."""
 
-    def __init__(self, max_items: int = 4096):  # choice: ~100 bytes a key, a few pairs' worth over
+    def __init__(self, max_items: int = 4096):  # choice: ~300 bytes a key, ~1 MB in all
         self.max_items = max_items
         self._keys: OrderedDict[str, None] = OrderedDict()
         self._lock = threading.Lock()

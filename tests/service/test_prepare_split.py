@@ -1,8 +1,8 @@
 """Never-seen pairs on a real pool of 2 (service.prepare_split): each image prepared on its
 own worker at once (proven by the workers' pids and the overlap of the two jobs' wall-clock
-spans), the same answer as one worker doing everything (A2PM_PREPARE_SPLIT=0), and a worker
-killed while it prepares one image: 502 for that request alone, the other image's products
-kept, the worker replaced."""
+spans; on two Ray replicas too), the same answer as one worker doing everything
+(A2PM_PREPARE_SPLIT=0), and a worker killed while it prepares one image: 502 for that
+request alone, the other image's products kept, the worker replaced."""
 
 from __future__ import annotations
 
@@ -15,12 +15,17 @@ import httpx
 import numpy as np
 import pytest
 
-from service_helpers import CHEAP, png, server_fixture, start_server, texture
+from service_helpers import CHEAP, engines_fixture, png, start_server, texture
 
 # DMESA's products (segmentation, dense map) are what a prepare job computes; SIFT keeps the
 # match itself cheap; the warm-up skips the segmenter (it loads on the first request)
 ENV = {**CHEAP, "A2PM_AREA": "dmesa"}
-server = server_fixture(workers=2, env=ENV)
+server = engines_fixture(workers=2, env=ENV)
+
+
+def pool_only(server):
+    if server.engine != "embedded":
+        pytest.skip("the embedded pool's own processes")
 
 
 def pair(seed: int) -> dict:
@@ -61,6 +66,7 @@ def test_a_never_seen_pair_is_prepared_on_both_workers_at_once(server):
 
 
 def test_the_answer_equals_that_of_one_worker_doing_everything(server, tmp_path_factory):
+    pool_only(server)
     split = match(server.url, pair(31)).json()
     assert split["prepare"] == "split"
     single_server = start_server(tmp_path_factory, workers=2,
@@ -77,6 +83,7 @@ def test_the_answer_equals_that_of_one_worker_doing_everything(server, tmp_path_
 
 
 def test_a_worker_killed_while_preparing_fails_its_request_alone(server):
+    pool_only(server)
     before = {w["pid"] for w in workers(server.url)}
     results = {}
 
