@@ -182,7 +182,7 @@ def _bench_localize(args) -> int:
     out = bench_localize(args.map, args.queries, args.cameras, conf=loc_conf(args),
                          subset=args.subset, arbitrary_scale=args.arbitrary_scale,
                          pipeline=pipeline(args), details=args.details, sweep=sweep,
-                         progress=not args.no_progress)
+                         progress=not args.no_progress, match_calls=args.match_calls)
     write_json(args.json, out)
     return 0
 
@@ -203,6 +203,10 @@ def _register_localize(bench) -> None:
                    help="the truth's unit is arbitrary: positions as a share of the largest "
                         "distance between two database cameras")
     p.add_argument("--json", metavar="OUT")
+    p.add_argument("--match-calls", action="store_true",
+                   help="also time each query warm against one match call per database image "
+                        "it matched (seconds_per_query_warm, match_calls_seconds, "
+                        "ratio_to_matches)")
     p.add_argument("--sweep-json", metavar="OUT",
                    help="also redo the 2D-3D step and the pose with the same matches for "
                         "every --ks x --radii x --max-errors, and write the figures here")

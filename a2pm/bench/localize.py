@@ -17,7 +17,16 @@ pose: position error (the truth's units) and rotation error (degrees).
   its 3D points (aligned to the truth) project into the query's true view, in front of
   it, seen from directions within :data:`COVISIBLE_ANGLE_DEG` of the query's.
 - ``seconds_per_query``: the mean wall time of a localization on a warm map (the
-  warm-up is not counted).
+  warm-up is not counted; the query's own features are computed inside it).
+- With ``match_calls``: per query, right after it, the same localization again with the
+  query's features cached too (``seconds_per_query_warm``), and one
+  :meth:`a2pm.pipeline.Pipeline.match` call per database image it matched, with the same
+  matcher, area, size and matcher settings, each decoding both images from their files,
+  as ``POST /v1/match``'s worker runs it (``match_calls_seconds``: their sum, the mean over
+  the queries); ``ratio_to_matches`` = ``seconds_per_query_warm / match_calls_seconds``.
+  Both sides go through the same ``Pipeline.match`` with the same cache, in the same
+  process, interleaved query by query (so the machine's load falls on both alike); the
+  HTTP transfer of a real ``/v1/match`` call is not in it.
 - With ``arbitrary_scale`` the position errors are shares of the largest distance between
   two database cameras of the query's scene, and the keys say so
   (``position_error_median_of_extent``; recall at "0.5%,1deg", "1%,1deg", "5%,5deg").
@@ -186,7 +195,7 @@ def _medians(rows) -> tuple:
 def bench_localize(map_path, queries, cameras: Sequence | None, conf: Mapping | None = None,
                    subset: str = "all", arbitrary_scale: bool = False, pipeline=None,
                    details: str | None = None, sweep: Mapping | None = None,
-                   progress: bool = True) -> dict:
+                   progress: bool = True, match_calls: bool = False) -> dict:
     """Localize every query of ``queries`` (a folder or a list) in the map and judge it
     against ``cameras`` (one ``cameras.jsonl`` per scene, giving the database images' and
     the queries' true poses).  Returns exactly the keys of docs/localization.md.
@@ -196,7 +205,8 @@ def bench_localize(map_path, queries, cameras: Sequence | None, conf: Mapping | 
     "ks": [...], "radii": [...], "max_errors": [...]}``: with the same matches, the 2D-3D
     step and the pose redone for every (k' <= k: the k' best retrieved only, radius_px,
     max_error_px), and per setting n_localized and the median errors written to OUT (the
-    figures behind those defaults)."""
+    figures behind those defaults).  ``match_calls``: also time the query warm against one
+    match call per matched database image (the module's docstring)."""
     from tqdm.auto import tqdm
     the_map, loc, qs, by_path, by_hash, aligned = _setup(map_path, queries, cameras, conf,
                                                          subset, pipeline)
@@ -209,6 +219,8 @@ def bench_localize(map_path, queries, cameras: Sequence | None, conf: Mapping | 
         r = loc._answer(p)
         seconds = time.perf_counter() - t0
         prepared.append((p, cam, scene))
+        versus = _versus_matches(loc, q.path, cam.K if q.K is None else q.K,
+                                 p["names"]) if match_calls else {}
         covisible = set()
         for (m, sc), al in aligned.items():
             if sc == scene:
@@ -220,7 +232,7 @@ def bench_localize(map_path, queries, cameras: Sequence | None, conf: Mapping | 
                      "retrieved": [d["name"] for d in r["retrieved"] if d["score"] is not None],
                      "covisible": sorted(covisible), "db_images": r["db_images"],
                      "cam_from_world": r["cam_from_world"],
-                     "timings": r["timings"]})
+                     "timings": r["timings"], **versus})
     if details:
         Path(details).write_text("".join(json.dumps(x) + "\n" for x in rows), encoding="utf-8")
     if sweep:
@@ -231,6 +243,13 @@ def bench_localize(map_path, queries, cameras: Sequence | None, conf: Mapping | 
                for x in rows if x["covisible"]]
     thresholds = RELATIVE_RECALL if arbitrary_scale else METRIC_RECALL
     n = len(rows)
+    extra = {}
+    if match_calls and rows:
+        warm = float(np.mean([x["seconds_warm"] for x in rows]))
+        calls = float(np.mean([x["match_calls_seconds"] for x in rows]))
+        extra = {"seconds_per_query_warm": warm, "match_calls_seconds": calls,
+                 "match_calls": float(np.mean([x["match_calls"] for x in rows])),
+                 "ratio_to_matches": warm / calls if calls else None}
     return {"n_queries": n, "n_localized": len(good),
             ("position_error_median_of_extent" if arbitrary_scale else
              "position_error_median"): pos,
@@ -240,7 +259,27 @@ def bench_localize(map_path, queries, cameras: Sequence | None, conf: Mapping | 
                        for key, p, a in thresholds},
             "retrieval_recall_at_k": float(np.mean(recalls)) if recalls else None,
             "seconds_per_query": float(np.mean([x["seconds"] for x in rows])) if rows else None,
-            "k": k, "area": loc.conf["area"], "matcher": loc.conf["matcher"]}
+            "k": k, "area": loc.conf["area"], "matcher": loc.conf["matcher"], **extra}
+
+
+def _versus_matches(loc, query, K, names) -> dict:
+    """A query localized again (its features now cached) and, against it, one match call
+    per database image in ``names`` as ``/v1/match``'s worker makes it (both images decoded
+    from their files, then :meth:`Pipeline.match` with the localizer's options)."""
+    from ..image_io import decode_image
+    t0 = time.perf_counter()
+    loc.localize(query, K=K)
+    warm = time.perf_counter() - t0
+    c = loc.conf
+    query_bytes = Path(query).read_bytes()
+    t0 = time.perf_counter()
+    for name in names:
+        image0 = decode_image(query_bytes, field="image0")
+        image1 = decode_image(loc.map.image_path(name).read_bytes(), field="image1")
+        loc.pipeline.match(image0, image1, area=c["area"], matcher=c["matcher"], size=c["size"],
+                           matcher_conf=c["matcher_conf"] or None, max_matches=c["max_matches"])
+    return {"seconds_warm": warm, "match_calls": len(names),
+            "match_calls_seconds": time.perf_counter() - t0}
 
 
 def _sweep(loc, prepared, aligned, arbitrary_scale: bool, sweep: Mapping) -> None:
