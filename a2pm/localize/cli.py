@@ -20,8 +20,11 @@ def pipeline(args):
 
 def _sfm_overrides(args) -> dict:
     """The matching flags as overrides of a2pm.sfm's conf (None: the preset's)."""
+    from ..sfm.match import parse_rotations
     out = {k: v for k, v in (("area", args.area), ("matcher", args.matcher), ("size", args.size),
-                             ("grid_px", getattr(args, "grid_px", None))) if v is not None}
+                             ("grid_px", getattr(args, "grid_px", None)),
+                             ("rotations", parse_rotations(getattr(args, "rotations", None))))
+           if v is not None}
     if args.max_keypoints is not None:
         out["matcher_conf"] = {"max_keypoints": args.max_keypoints}
     return out
@@ -224,6 +227,9 @@ def register(commands, bench) -> None:
     _matching_flags(p, "map")
     p.add_argument("--grid", type=float, dest="grid_px", metavar="PX",
                    help=f"keypoint merge grid (default {sfm_defaults['grid_px']})")
+    p.add_argument("--rotations", metavar="A,A,...",
+                   help="in-plane turns (deg) of a pair's second image to try when upright "
+                        "matching fails, e.g. 0,180 (default 0: upright only)")
     which = p.add_mutually_exclusive_group()
     which.add_argument("--pairs", metavar="pairs.txt")
     which.add_argument("--sequential", type=int, metavar="N")

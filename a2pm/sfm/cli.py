@@ -31,6 +31,9 @@ def _common(p, defaults) -> None:
     p.add_argument("--size", type=int, help=f"matching size, longer side (default {defaults['size']})")
     p.add_argument("--max-keypoints", type=int, metavar="N",
                    help="the point matcher's keypoints per image (its default otherwise)")
+    p.add_argument("--rotations", metavar="A,A,...",
+                   help="in-plane turns (deg) of a pair's second image to try when upright "
+                        "matching fails, e.g. 0,180 (default 0: upright only)")
     p.add_argument("--grid", type=float, dest="grid_px", metavar="PX",
                    help=f"keypoint merge grid in pixels at the matching size "
                         f"(default {defaults['grid_px']}; 0: exact coordinates only)")
@@ -46,11 +49,12 @@ def _common(p, defaults) -> None:
 
 
 def _kwargs(args) -> dict:
+    from .match import parse_rotations
     from .run import resolve_conf
     if args.workers < 1:
         raise InputError(f"--workers must be at least 1, got {args.workers}", field="workers")
     conf = resolve_conf(args.preset, area=args.area, matcher=args.matcher, size=args.size,
-                        grid_px=args.grid_px)
+                        grid_px=args.grid_px, rotations=parse_rotations(args.rotations))
     if args.max_keypoints is not None:
         conf = resolve_conf(conf, matcher_conf={**conf["matcher_conf"],
                                                 "max_keypoints": args.max_keypoints})

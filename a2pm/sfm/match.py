@@ -20,7 +20,8 @@ from ..geometry import fundamental_from_pose
 from ._io import Camera, PairRecord, PairStore
 
 __all__ = ["image_size", "record_from_pipeline", "record_from_client", "match_local",
-           "match_remote", "ImageReader", "check_options", "service_options"]
+           "match_remote", "ImageReader", "check_options", "service_options", "check_rotations",
+           "rotate_image", "unrotate_points", "parse_rotations"]
 
 log = logging.getLogger(__name__)
 
@@ -97,6 +98,96 @@ def record_from_client(name0: str, name1: str, r, cam0: Camera | None,
                    None if essential else p.F, p.inliers, cam0, cam1)
 
 
+def check_rotations(rotations, min_inliers: int) -> tuple[int, ...]:
+    """``rotations`` as a tuple of in-plane angles (degrees, counter-clockwise): 0, 90, 180 or
+    270, each once, 0 first (upright pairs are never matched rotated when upright works)."""
+    if isinstance(rotations, (int, str)) or not hasattr(rotations, "__iter__"):
+        raise ConfigError(f"rotations must be a list of angles among 0, 90, 180, 270, got "
+                          f"{rotations!r}", field="rotations")
+    out = tuple(rotations)
+    if not out or out[0] != 0 or len(set(out)) != len(out) or \
+            any(isinstance(a, bool) or a not in (0, 90, 180, 270) for a in out):
+        raise ConfigError(f"rotations must start with 0 and hold each of 0, 90, 180, 270 at "
+                          f"most once, got {list(out)!r}", field="rotations")
+    if not isinstance(min_inliers, int) or isinstance(min_inliers, bool) or min_inliers < 1:
+        raise ConfigError(f"rotation_min_inliers must be a whole number >= 1, got "
+                          f"{min_inliers!r}", field="rotation_min_inliers")
+    return out
+
+
+def parse_rotations(text: str | None) -> list[int] | None:
+    """``--rotations 0,180`` as a list (None: not given); checked by :func:`check_rotations`."""
+    if text is None:
+        return None
+    try:
+        out = [int(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise InputError(f"--rotations: expected angles separated by commas, e.g. 0,180, got "
+                         f"{text!r}", field="rotations") from None
+    check_rotations(out, 1)
+    return out
+
+
+def rotate_image(image: np.ndarray, angle: int) -> np.ndarray:
+    """``image`` turned ``angle`` degrees counter-clockwise (np.rot90)."""
+    return np.ascontiguousarray(np.rot90(image, angle // 90))
+
+
+def unrotate_points(points: np.ndarray, angle: int, width: int, height: int) -> np.ndarray:
+    """Pixels of :func:`rotate_image`'s output back to the ``width`` x ``height`` original."""
+    p = np.asarray(points, np.float64).reshape(-1, 2)
+    x, y = p[:, 0], p[:, 1]
+    if angle == 0:
+        return p.copy()
+    if angle == 90:    # rot90 once: (x, y) -> (y, W - 1 - x)
+        return np.column_stack([width - 1 - y, x])
+    if angle == 180:
+        return np.column_stack([width - 1 - x, height - 1 - y])
+    return np.column_stack([y, height - 1 - x])  # 270: (x, y) -> (H - 1 - y, x)
+
+
+def _inliers(r, essential: bool) -> int:
+    mask = (r.pose.inliers if r.pose is not None else None) if essential else r.F_inliers
+    return 0 if mask is None else int(np.count_nonzero(mask))
+
+
+def match_rotated(pipeline, image0, image1, K0, K1, options: Mapping,
+                  rotations: Sequence[int] = (0,), min_inliers: int = 15):
+    """Match a pair as :meth:`Pipeline.match` does; with more ``rotations`` than 0, a pair
+    with fewer than ``min_inliers`` verified matches upright is matched again with image 1
+    turned by each angle in turn (until one reaches ``min_inliers``), and the turn with the
+    most verified matches is kept, its points put back into image 1's own pixels and its
+    geometry estimated there again (E with the given K, else F).  Returns
+    ``(MatchResult, angle)``.  For image sets taken at several camera rolls (a ring over an
+    object, a camera turned on its side) with a matcher that is not rotation invariant."""
+    import dataclasses
+
+    from ..pipeline import _MatchOptions, _pose_or_fundamental
+    essential = K0 is not None
+    best, best_angle, best_n = None, 0, -1
+    for angle in rotations:
+        if angle == 0:
+            r = pipeline.match(image0, image1, K0=K0, K1=K1, **options)
+        else:
+            r = pipeline.match(image0, rotate_image(image1, angle), **options)
+            h, w = image1.shape[:2]
+            m = r.matches
+            m = dataclasses.replace(m, points1=unrotate_points(m.points1, angle, w, h))
+            opts = _MatchOptions(area=options.get("area", "none"),
+                                 matcher=options.get("matcher"), size=options["size"],
+                                 max_matches=None, estimator=pipeline.conf["estimator"],
+                                 estimator_threshold=None)
+            pose, F, F_inl = _pose_or_fundamental(m, image0.shape, image1.shape, K0, K1, opts)
+            r = dataclasses.replace(r, matches=m, pose=pose, F=F,
+                                    F_inliers=None if F_inl is None else np.asarray(F_inl, bool))
+        n = _inliers(r, essential)
+        if n > best_n:
+            best, best_angle, best_n = r, angle, n
+        if n >= min_inliers:
+            break
+    return best, best_angle
+
+
 def _bar(total: int, enabled: bool, desc: str):
     from tqdm.auto import tqdm
     return tqdm(total=total, unit="pair", desc=desc, disable=not enabled, smoothing=0.1,
@@ -105,16 +196,21 @@ def _bar(total: int, enabled: bool, desc: str):
 
 def match_local(pipeline, images_dir: Path, todo: Sequence[tuple[str, str]], store: PairStore,
                 cameras: Mapping[str, Camera] | None, options: Mapping, progress: bool = True,
-                on_pair: Callable[[PairRecord], None] | None = None) -> int:
-    """Match ``todo`` one pair after the other with ``pipeline`` (its models use every core)."""
+                on_pair: Callable[[PairRecord], None] | None = None,
+                rotations: Sequence[int] = (0,), rotation_min_inliers: int = 15) -> int:
+    """Match ``todo`` one pair after the other with ``pipeline`` (its models use every core);
+    ``rotations``: see :func:`match_rotated`."""
     read = ImageReader(images_dir)
     bar = _bar(len(todo), progress, "a2pm match-pairs")
     try:
         for a, b in todo:
             c0 = cameras[a] if cameras else None
             c1 = cameras[b] if cameras else None
-            r = pipeline.match(read(a), read(b), K0=None if c0 is None else c0.K,
-                               K1=None if c1 is None else c1.K, **options)
+            r, angle = match_rotated(pipeline, read(a), read(b), None if c0 is None else c0.K,
+                                     None if c1 is None else c1.K, options, rotations,
+                                     rotation_min_inliers)
+            if angle:
+                log.info("%s %s matched with %s turned %d deg", a, b, b, angle)
             rec = record_from_pipeline(a, b, r, c0, c1)
             store.write(rec)
             if on_pair is not None:

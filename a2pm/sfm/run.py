@@ -4,6 +4,9 @@
 
 - ``area``, ``matcher``, ``size``, ``matcher_conf``: the matching (as
   :meth:`a2pm.pipeline.Pipeline.match`);
+- ``rotations``, ``rotation_min_inliers``: the in-plane turns of a pair's second image
+  tried when upright matching verifies fewer than ``rotation_min_inliers`` matches
+  (:func:`a2pm.sfm.match.match_rotated`);
 - ``grid_px``: the keypoint merge grid (:mod:`a2pm.sfm.merge`);
 - ``mapping``: overrides of :data:`a2pm.sfm.reconstruction.default_conf`.
 """
@@ -21,7 +24,7 @@ from ..config import merge_conf
 from ..errors import ConfigError, InputError
 from . import export, pairs as pairs_step, reconstruction
 from ._io import PairStore, cameras_digest, check_settings, read_cameras
-from .match import check_options, image_size, match_local, match_remote
+from .match import check_options, check_rotations, image_size, match_local, match_remote
 
 __all__ = ["default_conf", "presets", "resolve_conf", "match_pairs", "sfm"]
 
@@ -43,6 +46,16 @@ default_conf = {
     # same camera positions (4.3 mm median either way) 3.3x faster, LighterGlue's cost being
     # quadratic in the keypoints; ALIKED+LightGlue's own default is 2048 too
     "matcher_conf": {"max_keypoints": 2048},
+    # choice: upright only, [0]; [0, 180] (or [0, 90, 180, 270]) matches a pair again with its
+    # second image turned when upright it verifies fewer than rotation_min_inliers matches:
+    # for sets shot at several camera rolls with a matcher that is not rotation invariant
+    # (ALIKED, XFeat).  Measured on temple-ring (docs/localization.md): its views 0012-0016
+    # are rolled 180 deg against 0001-0011, and upright ALIKED+LightGlue finds 0 correct
+    # matches across (0005-0013, 25 deg apart on the ring: 17 matches, 0 correct; turned:
+    # 1107, 977 correct).  Not the default: every pair that fails upright (on an exhaustive
+    # set, most) costs one match more per extra angle
+    "rotations": [0],
+    "rotation_min_inliers": 15,  # COLMAP's min_num_matches: a pair the mapper would use
     "grid_px": 1.0,       # see a2pm.sfm.merge
     "mapping": {},        # see a2pm.sfm.reconstruction.default_conf
 }
@@ -88,6 +101,10 @@ def _prepare(conf, images, out, cameras, pairs, exhaustive, sequential, overwrit
     check_options(options)
     settings = {**options, "grid_px": conf["grid_px"], "images": str(images.resolve()),
                 "cameras": cameras_digest(cams)}
+    rotations = check_rotations(conf["rotations"], conf["rotation_min_inliers"])
+    if rotations != (0,):  # only then, so folders matched before the option stay valid
+        settings.update(rotations=list(rotations),
+                        rotation_min_inliers=conf["rotation_min_inliers"])
     check_settings(out, settings, overwrite)
     scales = {n: conf["size"] / max(sizes[n]) for n in used}
     return images, out, pair_list, sizes, cams, options, scales
@@ -110,6 +127,10 @@ def match_pairs(conf: str | Mapping | None, images: str | os.PathLike, out: str 
         log.info("%d of %d pairs already matched in %s", len(pair_list) - len(todo),
                  len(pair_list), out)
     t_match = time.perf_counter()
+    rotations = tuple(conf["rotations"])
+    if todo and server and rotations != (0,):
+        raise ConfigError("rotations other than [0] match locally only (not with --server)",
+                          field="rotations")
     if todo and server:
         match_remote(server, images, todo, store, cams, options, workers or 4, progress, api_key)
     elif todo:
@@ -117,7 +138,8 @@ def match_pairs(conf: str | Mapping | None, images: str | os.PathLike, out: str 
             from ..cache import Cache
             from ..pipeline import Pipeline
             pipeline = Pipeline(cache=Cache())
-        match_local(pipeline, images, todo, store, cams, options, progress)
+        match_local(pipeline, images, todo, store, cams, options, progress,
+                    rotations=rotations, rotation_min_inliers=conf["rotation_min_inliers"])
     match_s = time.perf_counter() - t_match
     counts = export.main({"grid_px": conf["grid_px"]}, out, pair_list, sizes, scales, cams)
     return {"n_pairs": len(pair_list), "n_matched": len(todo),

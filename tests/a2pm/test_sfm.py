@@ -306,3 +306,65 @@ def test_unknown_preset_and_setting():
     assert resolve_conf(None)["matcher"] == "aliked_lightglue"
     conf = resolve_conf("dmesa-xfeat", size=640)
     assert (conf["area"], conf["matcher"], conf["size"]) == ("dmesa", "xfeat_lighterglue", 640)
+
+
+def test_rotated_points_map_back_to_their_pixels():
+    from a2pm.sfm.match import rotate_image, unrotate_points
+    image = np.arange(4 * 6).reshape(4, 6)  # 6 wide, 4 high
+    for angle in (0, 90, 180, 270):
+        turned = rotate_image(image, angle)
+        ys, xs = np.mgrid[0:turned.shape[0], 0:turned.shape[1]]
+        back = unrotate_points(np.c_[xs.ravel(), ys.ravel()], angle, 6, 4).astype(int)
+        assert (image[back[:, 1], back[:, 0]] == turned.ravel()).all(), angle
+
+
+def test_bad_rotations_refused(tmp_path, capsys):
+    from a2pm.sfm import resolve_conf
+    from a2pm.sfm.match import check_rotations
+    for bad in ([180], [0, 45], [0, 180, 180], 180, [0, True]):
+        with pytest.raises(ConfigError, match="rotations"):
+            check_rotations(bad, 15)
+    with pytest.raises(ConfigError, match="rotation_min_inliers"):
+        check_rotations([0, 180], 0)
+    assert resolve_conf(None)["rotations"] == [0]
+    assert cli(["sfm", "--images", str(tmp_path), "--out", str(tmp_path / "o"),
+                "--rotations", "0,x"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--rotations" in err[0]
+
+
+def _sampson(p0, p1, cam0, cam1) -> np.ndarray:
+    R = cam1.R @ cam0.R.T
+    t = cam1.t - R @ cam0.t
+    tx = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
+    F = np.linalg.inv(cam1.K).T @ tx @ R @ np.linalg.inv(cam0.K)
+    x0, x1 = np.c_[p0, np.ones(len(p0))], np.c_[p1, np.ones(len(p1))]
+    Fx0, Ftx1 = x0 @ F.T, x1 @ F
+    return np.abs(np.sum(x1 * Fx0, 1)) / np.sqrt(Fx0[:, 0] ** 2 + Fx0[:, 1] ** 2 +
+                                                  Ftx1[:, 0] ** 2 + Ftx1[:, 1] ** 2)
+
+
+def test_rotations_match_a_pair_rolled_180_deg(data_dir, pipeline, tmp_path):
+    """temple-ring 0005 and 0013 stand 25 deg apart on the ring, 0013's camera rolled 180 deg:
+    upright, ALIKED+LightGlue verifies next to nothing; with rotations [0, 180] the pair is
+    matched turned, and its verified matches, put back into 0013's pixels, lie on the true
+    epipolar lines."""
+    from a2pm.sfm._io import PairStore, read_camera_lines
+    temple = data_dir / "sfm" / "temple-ring"
+    a, b = "templeSR0005.png", "templeSR0013.png"
+    pf = pairs_file(tmp_path / "pair.txt", [(a, b)])
+    conf = {"area": "none", "matcher": "aliked_lightglue", "size": 640,
+            "matcher_conf": {"max_keypoints": 1024}}
+    kw = dict(cameras=temple / "cameras.jsonl", pairs=pf, progress=False, pipeline=pipeline)
+    match_pairs(conf, temple / "images", tmp_path / "upright", **kw)
+    match_pairs({**conf, "rotations": [0, 180]}, temple / "images", tmp_path / "turned", **kw)
+    up = PairStore(tmp_path / "upright").read(a, b)
+    turned = PairStore(tmp_path / "turned").read(a, b)
+    assert up.inliers.sum() < 15
+    assert turned.model == "E" and turned.inliers.sum() >= 100
+    cams = {p.name: c for p, c in read_camera_lines(temple / "cameras.jsonl").items()}
+    d = _sampson(turned.points0[turned.inliers], turned.points1[turned.inliers], cams[a], cams[b])
+    assert np.median(d) < 1.0
+    settings = json.loads((tmp_path / "turned" / "settings.json").read_text())
+    assert settings["rotations"] == [0, 180]
+    assert "rotations" not in json.loads((tmp_path / "upright" / "settings.json").read_text())
