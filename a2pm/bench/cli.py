@@ -195,6 +195,13 @@ def _bench_retrieval(args) -> int:
     return 0
 
 
+def _bench_alignment(args) -> int:
+    from ..localize.cli import write_json
+    from .alignment import bench_alignment
+    write_json(args.json, bench_alignment(args.map, args.cameras, args.details))
+    return 0
+
+
 def _register_localize(bench) -> None:
     from ..localize.cli import localize_flags
     p = bench.add_parser("localize", help="localization accuracy against ground truth")
@@ -214,6 +221,15 @@ def _register_localize(bench) -> None:
     p.add_argument("--radii", default="0.5,1,2,4,8", metavar="PX,PX,...")
     p.add_argument("--max-errors", default="4,8,12,16", metavar="PX,PX,...")
     p.set_defaults(func=_bench_localize)
+
+    p = bench.add_parser("alignment", help="where a localization bench's errors come from: "
+                         "the map's database cameras and the alignment's rotation")
+    p.add_argument("--map", required=True, help="the map folder")
+    p.add_argument("--cameras", required=True, metavar="cameras.jsonl", help="the truth")
+    p.add_argument("--details", required=True, metavar="rows.jsonl",
+                   help="a2pm bench localize --details on that map")
+    p.add_argument("--json", metavar="OUT")
+    p.set_defaults(func=_bench_alignment)
 
     p = bench.add_parser("retrieval", help="retrieval time against synthetic index sizes")
     p.add_argument("--sizes", default="1000,10000,100000")
