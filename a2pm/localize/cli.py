@@ -23,7 +23,9 @@ def _sfm_overrides(args) -> dict:
     from ..sfm.match import parse_rotations
     out = {k: v for k, v in (("area", args.area), ("matcher", args.matcher), ("size", args.size),
                              ("grid_px", getattr(args, "grid_px", None)),
-                             ("rotations", parse_rotations(getattr(args, "rotations", None))))
+                             ("rotations", parse_rotations(getattr(args, "rotations", None))),
+                             ("estimator", getattr(args, "estimator", None)),
+                             ("estimator_threshold", getattr(args, "estimator_threshold", None)))
            if v is not None}
     if args.max_keypoints is not None:
         out["matcher_conf"] = {"max_keypoints": args.max_keypoints}
@@ -227,6 +229,10 @@ def register(commands, bench) -> None:
     _matching_flags(p, "map")
     p.add_argument("--grid", type=float, dest="grid_px", metavar="PX",
                    help=f"keypoint merge grid (default {sfm_defaults['grid_px']})")
+    p.add_argument("--estimator", choices=("opencv", "poselib"),
+                   help="pair verification: opencv (MAGSAC++, the default) or poselib")
+    p.add_argument("--estimator-threshold", type=float, metavar="PX",
+                   help="its inlier threshold at the matching size (default: the estimator's)")
     p.add_argument("--rotations", metavar="A,A,...",
                    help="in-plane turns (deg) of a pair's second image to try when upright "
                         "matching fails, e.g. 0,180 (default 0: upright only)")

@@ -320,6 +320,8 @@ def build(images: str | os.PathLike, out: str | os.PathLike,
                     "size": sfm_conf["size"], "matcher_conf": dict(sfm_conf["matcher_conf"]),
                     "grid_px": sfm_conf["grid_px"], "mapping": dict(sfm_conf["mapping"]),
                     "rotations": list(sfm_conf["rotations"]),
+                    "estimator": sfm_conf["estimator"],
+                    "estimator_threshold": sfm_conf["estimator_threshold"],
                     "pairs": mode, "subset": subset, "known_intrinsics": cams is not None,
                     "n_pairs": done["n_pairs"], "verified_pairs": done["verified_pairs"]}
         with atomic_path(out) as staging:

@@ -31,6 +31,10 @@ def _common(p, defaults) -> None:
     p.add_argument("--size", type=int, help=f"matching size, longer side (default {defaults['size']})")
     p.add_argument("--max-keypoints", type=int, metavar="N",
                    help="the point matcher's keypoints per image (its default otherwise)")
+    p.add_argument("--estimator", choices=("opencv", "poselib"),
+                   help="pair verification: opencv (MAGSAC++, the default) or poselib")
+    p.add_argument("--estimator-threshold", type=float, metavar="PX",
+                   help="its inlier threshold at the matching size (default: the estimator's)")
     p.add_argument("--rotations", metavar="A,A,...",
                    help="in-plane turns (deg) of a pair's second image to try when upright "
                         "matching fails, e.g. 0,180 (default 0: upright only)")
@@ -54,7 +58,8 @@ def _kwargs(args) -> dict:
     if args.workers < 1:
         raise InputError(f"--workers must be at least 1, got {args.workers}", field="workers")
     conf = resolve_conf(args.preset, area=args.area, matcher=args.matcher, size=args.size,
-                        grid_px=args.grid_px, rotations=parse_rotations(args.rotations))
+                        grid_px=args.grid_px, rotations=parse_rotations(args.rotations),
+                        estimator=args.estimator, estimator_threshold=args.estimator_threshold)
     if args.max_keypoints is not None:
         conf = resolve_conf(conf, matcher_conf={**conf["matcher_conf"],
                                                 "max_keypoints": args.max_keypoints})

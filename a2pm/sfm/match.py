@@ -175,8 +175,9 @@ def match_rotated(pipeline, image0, image1, K0, K1, options: Mapping,
             m = dataclasses.replace(m, points1=unrotate_points(m.points1, angle, w, h))
             opts = _MatchOptions(area=options.get("area", "none"),
                                  matcher=options.get("matcher"), size=options["size"],
-                                 max_matches=None, estimator=pipeline.conf["estimator"],
-                                 estimator_threshold=None)
+                                 max_matches=None,
+                                 estimator=options.get("estimator") or pipeline.conf["estimator"],
+                                 estimator_threshold=options.get("estimator_threshold"))
             pose, F, F_inl = _pose_or_fundamental(m, image0.shape, image1.shape, K0, K1, opts)
             r = dataclasses.replace(r, matches=m, pose=pose, F=F,
                                     F_inliers=None if F_inl is None else np.asarray(F_inl, bool))

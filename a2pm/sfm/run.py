@@ -7,6 +7,8 @@
 - ``rotations``, ``rotation_min_inliers``: the in-plane turns of a pair's second image
   tried when upright matching verifies fewer than ``rotation_min_inliers`` matches
   (:func:`a2pm.sfm.match.match_rotated`);
+- ``estimator``, ``estimator_threshold``: the pair verification (None: the pipeline's,
+  MAGSAC++ at 0.5 px for E);
 - ``grid_px``: the keypoint merge grid (:mod:`a2pm.sfm.merge`);
 - ``mapping``: overrides of :data:`a2pm.sfm.reconstruction.default_conf`.
 """
@@ -56,6 +58,14 @@ default_conf = {
     # set, most) costs one match more per extra angle
     "rotations": [0],
     "rotation_min_inliers": 15,  # COLMAP's min_num_matches: a pair the mapper would use
+    # the pair verification, as Pipeline.match takes it; None: the pipeline's (MAGSAC++, E at
+    # 0.5 px of the matching size: SPEC 7), kept as the default (the Strecha maps are built
+    # with it).  "poselib" (LO-RANSAC, 1 px) registers all 8 temple-ring database views in one
+    # model where MAGSAC++ at 0.5 px leaves three models of 3 (docs/localization.md): on that
+    # narrow-angle camera (f = 1520 px at 640 px, matched at 1024) MAGSAC++'s inliers are
+    # half of the matches within 1 px of the true epipolar lines, too few shared tracks
+    "estimator": None,
+    "estimator_threshold": None,
     "grid_px": 1.0,       # see a2pm.sfm.merge
     "mapping": {},        # see a2pm.sfm.reconstruction.default_conf
 }
@@ -98,6 +108,12 @@ def _prepare(conf, images, out, cameras, pairs, exhaustive, sequential, overwrit
                              f"but {sizes[n][0]}x{sizes[n][1]} on disk", field="cameras")
     options = {"area": conf["area"], "matcher": conf["matcher"], "size": conf["size"],
                "matcher_conf": dict(conf["matcher_conf"])}
+    if conf["estimator"] is not None or conf["estimator_threshold"] is not None:
+        # only then, so folders matched before the option stay valid
+        from ..geometry import check_estimator
+        options["estimator"] = conf["estimator"] or "opencv"
+        options["estimator_threshold"] = conf["estimator_threshold"]
+        check_estimator(options["estimator"], options["estimator_threshold"])
     check_options(options)
     settings = {**options, "grid_px": conf["grid_px"], "images": str(images.resolve()),
                 "cameras": cameras_digest(cams)}
@@ -131,6 +147,9 @@ def match_pairs(conf: str | Mapping | None, images: str | os.PathLike, out: str 
     if todo and server and rotations != (0,):
         raise ConfigError("rotations other than [0] match locally only (not with --server)",
                           field="rotations")
+    if todo and server and "estimator" in options:
+        raise ConfigError("estimator: the local matching's only (not with --server)",
+                          field="estimator")
     if todo and server:
         match_remote(server, images, todo, store, cams, options, workers or 4, progress, api_key)
     elif todo:

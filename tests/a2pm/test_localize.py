@@ -489,3 +489,22 @@ def test_rotation_error_keeps_small_angles():
     noisy = np.round(np.eye(3) + np.random.default_rng(0).normal(0, 5e-7, (3, 3)), 6)
     assert rotation_error_deg(R, noisy) == pytest.approx(0.04, abs=0.003)
     assert rotation_error_deg(np.eye(3), -np.diag([1.0, -1.0, 1.0])) == pytest.approx(180.0)
+
+
+def test_bench_against_match_calls_and_alignment(built, images, fountain, pipeline, tmp_path):
+    """a2pm bench localize --match-calls and a2pm bench alignment on the session's map."""
+    from a2pm.bench.alignment import bench_alignment
+    from a2pm.bench.localize import bench_localize
+    rows = tmp_path / "rows.jsonl"
+    out = bench_localize(built, images, [fountain / "cameras.jsonl"], conf=LOC, subset="odd",
+                         pipeline=pipeline, details=str(rows), progress=False, match_calls=True)
+    assert out["n_queries"] == out["n_localized"] == 3 and out["match_calls"] == LOC["k"]
+    assert out["ratio_to_matches"] == pytest.approx(out["seconds_per_query_warm"] /
+                                                    out["match_calls_seconds"])
+    # the warm localization is its match calls and little more (loose: the machine is shared)
+    assert 0 < out["ratio_to_matches"] < 2.0
+    a = bench_alignment(built, fountain / "cameras.jsonl", rows)
+    assert [r["name"] for r in a["database"]] == NAMES[0::2] and len(a["queries"]) == 3
+    assert a["database_position_error_centres_fit_median"] < POSITION_BOUND_M
+    assert a["queries_rotation_error_deg_centres_fit_median"] <= ROTATION_BOUND_DEG
+    assert len(a["database_centres_singular_values"]) == 3 and a["fits_angle_deg"] >= 0

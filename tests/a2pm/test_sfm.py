@@ -368,3 +368,15 @@ def test_rotations_match_a_pair_rolled_180_deg(data_dir, pipeline, tmp_path):
     settings = json.loads((tmp_path / "turned" / "settings.json").read_text())
     assert settings["rotations"] == [0, 180]
     assert "rotations" not in json.loads((tmp_path / "upright" / "settings.json").read_text())
+
+
+def test_verification_estimator_option(fountain, tmp_path):
+    from a2pm.sfm import resolve_conf
+    assert resolve_conf(None)["estimator"] is None  # the pipeline's MAGSAC++
+    with pytest.raises(ConfigError, match="estimator"):
+        match_pairs({**CONF, "estimator": "ransac"}, fountain / "images", tmp_path / "o",
+                    progress=False)
+    with pytest.raises(ConfigError, match="threshold"):
+        match_pairs({**CONF, "estimator": "poselib", "estimator_threshold": -1},
+                    fountain / "images", tmp_path / "o", progress=False)
+    assert not (tmp_path / "o").exists()
