@@ -229,13 +229,8 @@ def register(commands, bench) -> None:
     _matching_flags(p, "map")
     p.add_argument("--grid", type=float, dest="grid_px", metavar="PX",
                    help=f"keypoint merge grid (default {sfm_defaults['grid_px']})")
-    p.add_argument("--estimator", choices=("opencv", "poselib"),
-                   help="pair verification: opencv (MAGSAC++, the default) or poselib")
-    p.add_argument("--estimator-threshold", type=float, metavar="PX",
-                   help="its inlier threshold at the matching size (default: the estimator's)")
-    p.add_argument("--rotations", metavar="A,A,...",
-                   help="in-plane turns (deg) of a pair's second image to try when upright "
-                        "matching fails, e.g. 0,180 (default 0: upright only)")
+    from ..sfm.cli import pair_flags
+    pair_flags(p)
     which = p.add_mutually_exclusive_group()
     which.add_argument("--pairs", metavar="pairs.txt")
     which.add_argument("--sequential", type=int, metavar="N")

@@ -6,7 +6,18 @@ import json
 
 from ..errors import InputError
 
-__all__ = ["register"]
+__all__ = ["register", "pair_flags"]
+
+
+def pair_flags(p) -> None:
+    """The pair verification and rotation flags (a2pm sfm, a2pm map build)."""
+    p.add_argument("--estimator", choices=("opencv", "poselib"),
+                   help="pair verification: opencv (MAGSAC++, the default) or poselib")
+    p.add_argument("--estimator-threshold", type=float, metavar="PX",
+                   help="its inlier threshold at the matching size (default: the estimator's)")
+    p.add_argument("--rotations", metavar="A,A,...",
+                   help="in-plane turns (deg) of a pair's second image to try when upright "
+                        "matching fails, e.g. 0,180 (default 0: upright only)")
 
 
 def _common(p, defaults) -> None:
@@ -31,13 +42,7 @@ def _common(p, defaults) -> None:
     p.add_argument("--size", type=int, help=f"matching size, longer side (default {defaults['size']})")
     p.add_argument("--max-keypoints", type=int, metavar="N",
                    help="the point matcher's keypoints per image (its default otherwise)")
-    p.add_argument("--estimator", choices=("opencv", "poselib"),
-                   help="pair verification: opencv (MAGSAC++, the default) or poselib")
-    p.add_argument("--estimator-threshold", type=float, metavar="PX",
-                   help="its inlier threshold at the matching size (default: the estimator's)")
-    p.add_argument("--rotations", metavar="A,A,...",
-                   help="in-plane turns (deg) of a pair's second image to try when upright "
-                        "matching fails, e.g. 0,180 (default 0: upright only)")
+    pair_flags(p)
     p.add_argument("--grid", type=float, dest="grid_px", metavar="PX",
                    help=f"keypoint merge grid in pixels at the matching size "
                         f"(default {defaults['grid_px']}; 0: exact coordinates only)")
