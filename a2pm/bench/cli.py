@@ -182,7 +182,7 @@ def _bench_localize(args) -> int:
     out = bench_localize(args.map, args.queries, args.cameras, conf=loc_conf(args),
                          subset=args.subset, arbitrary_scale=args.arbitrary_scale,
                          pipeline=pipeline(args), details=args.details, sweep=sweep,
-                         progress=not args.no_progress)
+                         progress=not args.no_progress, match_calls=args.match_calls)
     write_json(args.json, out)
     return 0
 
@@ -195,6 +195,13 @@ def _bench_retrieval(args) -> int:
     return 0
 
 
+def _bench_alignment(args) -> int:
+    from ..localize.cli import write_json
+    from .alignment import bench_alignment
+    write_json(args.json, bench_alignment(args.map, args.cameras, args.details))
+    return 0
+
+
 def _register_localize(bench) -> None:
     from ..localize.cli import localize_flags
     p = bench.add_parser("localize", help="localization accuracy against ground truth")
@@ -203,6 +210,10 @@ def _register_localize(bench) -> None:
                    help="the truth's unit is arbitrary: positions as a share of the largest "
                         "distance between two database cameras")
     p.add_argument("--json", metavar="OUT")
+    p.add_argument("--match-calls", action="store_true",
+                   help="also time each query warm against one match call per database image "
+                        "it matched (seconds_per_query_warm, match_calls_seconds, "
+                        "ratio_to_matches)")
     p.add_argument("--sweep-json", metavar="OUT",
                    help="also redo the 2D-3D step and the pose with the same matches for "
                         "every --ks x --radii x --max-errors, and write the figures here")
@@ -210,6 +221,15 @@ def _register_localize(bench) -> None:
     p.add_argument("--radii", default="0.5,1,2,4,8", metavar="PX,PX,...")
     p.add_argument("--max-errors", default="4,8,12,16", metavar="PX,PX,...")
     p.set_defaults(func=_bench_localize)
+
+    p = bench.add_parser("alignment", help="where a localization bench's errors come from: "
+                         "the map's database cameras and the alignment's rotation")
+    p.add_argument("--map", required=True, help="the map folder")
+    p.add_argument("--cameras", required=True, metavar="cameras.jsonl", help="the truth")
+    p.add_argument("--details", required=True, metavar="rows.jsonl",
+                   help="a2pm bench localize --details on that map")
+    p.add_argument("--json", metavar="OUT")
+    p.set_defaults(func=_bench_alignment)
 
     p = bench.add_parser("retrieval", help="retrieval time against synthetic index sizes")
     p.add_argument("--sizes", default="1000,10000,100000")
