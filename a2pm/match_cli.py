@@ -53,7 +53,8 @@ def result_document(result, image0: np.ndarray, image1: np.ndarray,
     ``image0``/``image1`` (width, height, channels), ``matches`` (count, points0, points1,
     confidence), ``areas`` (box0, box1, score, matches, inliers, kept, status, mean_sampson,
     consistency, window0, window1), ``screened_out`` (box0, box1, score, direction: the
-    proposals the support screen dropped), ``n_area_pairs``, ``fallback_used``, ``pose``
+    proposals the support screen dropped), ``n_area_pairs``, ``fallback_used``, ``area_used``,
+    ``auto_reason``, ``pose``
     (model, R, t, F, n_inliers, inlier_mask), ``cache_hits``, ``settings`` (with K0/K1 when
     given) and ``timings`` (seconds per stage)."""
     m = result.matches
@@ -92,6 +93,7 @@ def result_document(result, image0: np.ndarray, image1: np.ndarray,
                               "score": _f(p.score), "direction": p.direction}
                              for p in result.screened_out],
             "n_area_pairs": int(result.n_area_pairs), "fallback_used": bool(result.fallback_used),
+            "area_used": result.area_used, "auto_reason": result.auto_reason,
             "pose": pose, "cache_hits": dict(result.cache_hits), "settings": settings,
             "timings": {k: float(v) for k, v in result.timings.items()}}
 
@@ -117,7 +119,10 @@ def register(commands, bench) -> None:
     p = commands.add_parser("match", help="match one image pair; print a summary, draw it")
     p.add_argument("image0", help="image file 0")
     p.add_argument("image1", help="image file 1")
-    p.add_argument("--area", help="area method: none, dmesa or mesa (default: the pipeline's)")
+    p.add_argument("--area", help="area method: none, dmesa, mesa or auto (default: the "
+                   "pipeline's)")
+    p.add_argument("--auto-conf", metavar="JSON", help="with --area auto: the rule's settings, "
+                   "e.g. '{\"min_inliers\": 200}' (a2pm/auto_area.py)")
     p.add_argument("--matcher", help="point matcher (default: the pipeline's)")
     p.add_argument("--size", type=_positive, help="the point matcher's input size (px)")
     p.add_argument("--K0", metavar="fx,fy,cx,cy", help="intrinsics of image 0: fx,fy,cx,cy or "
@@ -144,7 +149,9 @@ def _match(args) -> int:
     from .pipeline import Pipeline
     from .viz import draw_match
 
+    from .auto_area import parse_auto_conf
     K0, K1 = parse_K(args.K0, "K0"), parse_K(args.K1, "K1")
+    auto_conf = parse_auto_conf(args.auto_conf)
     viz = Path(args.viz) if args.viz else None
     if viz is not None and viz.suffix.lower() not in _IMAGE_EXT:
         raise ConfigError(f"--viz: cannot write {viz.suffix or 'an extension-less'} files; "
@@ -154,7 +161,7 @@ def _match(args) -> int:
     try:
         result = Pipeline(device=args.device, cache=cache).match(
             image0, image1, area=args.area, matcher=args.matcher, K0=K0, K1=K1, size=args.size,
-            max_matches=args.max_matches)
+            max_matches=args.max_matches, auto_conf=auto_conf)
     finally:
         close = getattr(cache, "close", None)
         if close is not None:
@@ -175,7 +182,8 @@ def _match(args) -> int:
         _write_atomic(viz, data.tobytes())
     summary = {"matches": doc["matches"]["count"], "inliers": doc["pose"]["n_inliers"],
                "pose": doc["pose"]["model"] if doc["pose"]["inlier_mask"] is not None else "none",
-               "area": result.settings.get("area"), "matcher": result.settings.get("matcher"),
+               "area": result.settings.get("area"), "area_used": result.area_used,
+               "matcher": result.settings.get("matcher"),
                "area_pairs_kept": sum(1 for a in result.areas if a.kept),
                "fallback_used": bool(result.fallback_used),
                "timings": {k: round(float(v), 4) for k, v in result.timings.items()},

@@ -15,7 +15,7 @@ import logging
 import threading
 import time
 from contextlib import contextmanager
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Mapping
 
 import numpy as np
@@ -23,6 +23,7 @@ import numpy as np
 from . import allocator
 from .area_graph import AreaGraph
 from .area_matchers import available_area_matchers, get_area_matcher
+from .auto_area import decide, evidence, make_auto_conf
 from .cache import Cache, NullCache, content_key
 from .config import merge_conf
 from .device import resolve_device
@@ -56,7 +57,10 @@ class MatchResult:
     mask when K0 and K1 are given, else None; ``F``: the fundamental matrix when K
     is missing, ``F_inliers`` its MAGSAC++ inlier mask over ``matches``.  ``fallback_used``: no area pair was kept and the whole-image
     matches were returned.  ``timings``: seconds per stage; ``cache_hits``: per
-    cached product.
+    cached product.  ``area_used``: the area method that ran (``"none"``, ``"dmesa"``,
+    ``"mesa"``; with ``area="auto"`` the rule's choice), ``auto_reason``: for ``"auto"``,
+    the whole-image match's figures, the thresholds and which failed
+    (:func:`a2pm.auto_area.decide`), else None.
     """
 
     matches: Matches
@@ -71,6 +75,8 @@ class MatchResult:
     timings: Mapping[str, float] = field(default_factory=dict)
     cache_hits: Mapping[str, bool] = field(default_factory=dict)
     settings: Mapping[str, Any] = field(default_factory=dict)
+    area_used: str = "none"
+    auto_reason: Mapping[str, Any] | None = None
 
 
 class _Timer:
@@ -86,11 +92,19 @@ class _Timer:
             self.timings[stage] = self.timings.get(stage, 0.0) + time.perf_counter() - t0
 
 
-def _check_area(area: str) -> None:
-    """A ``ConfigError`` unless ``area`` names an area matcher (``"none"`` among them)."""
-    if area not in available_area_matchers():
+def area_choices() -> tuple[str, ...]:
+    """What a match's ``area`` may be: every area matcher (``"none"`` among them) and
+    ``"auto"`` (:mod:`a2pm.auto_area`)."""
+    return (*available_area_matchers(), "auto")
+
+
+def _check_area(area: str, allow_auto: bool = False) -> None:
+    """A ``ConfigError`` unless ``area`` names an area matcher (``"none"`` among them), or
+    with ``allow_auto`` is ``"auto"``."""
+    allowed = area_choices() if allow_auto else available_area_matchers()
+    if area not in allowed:
         raise ConfigError(f"unknown area method {area!r}; allowed: "
-                          f"{', '.join(available_area_matchers())}", field="area")
+                          f"{', '.join(allowed)}", field="area")
 
 
 @dataclass(frozen=True)
@@ -103,11 +117,12 @@ class _MatchOptions:
     max_matches: int | None
     estimator: str
     estimator_threshold: float | None
+    auto_conf: Mapping[str, Any] | None = None  # the rule's settings (merged), for "auto"
 
     def check(self) -> None:
         """Raise a ``ConfigError`` (or ``check_estimator``'s) for the first bad choice."""
         check_estimator(self.estimator, self.estimator_threshold)
-        _check_area(self.area)
+        _check_area(self.area, allow_auto=True)
         if self.matcher not in available_matchers():
             raise ConfigError(f"unknown matcher {self.matcher!r}; allowed: "
                               f"{', '.join(available_matchers())}", field="matcher")
@@ -122,9 +137,12 @@ class _MatchOptions:
 
     def settings(self, matcher_conf: Mapping[str, Any]) -> dict[str, Any]:
         """``MatchResult.settings``: these choices and the point matcher's conf."""
-        return {"area": self.area, "matcher": self.matcher, "size": self.size,
-                "max_matches": self.max_matches, "matcher_conf": dict(matcher_conf),
-                "estimator": self.estimator, "estimator_threshold": self.estimator_threshold}
+        out = {"area": self.area, "matcher": self.matcher, "size": self.size,
+               "max_matches": self.max_matches, "matcher_conf": dict(matcher_conf),
+               "estimator": self.estimator, "estimator_threshold": self.estimator_threshold}
+        if self.area == "auto":
+            out["auto_conf"] = dict(self.auto_conf)
+        return out
 
 
 def _checked_intrinsics(K0, K1) -> tuple:
@@ -236,7 +254,8 @@ class Pipeline:
         area matcher's per-image products and, for a sparse default matcher, its features at
         the default size.  Returns which were already cached."""
         area = self.conf["area"] if area is None else area
-        _check_area(area)
+        _check_area(area, allow_auto=True)
+        area = "none" if area == "auto" else area  # "auto" segments a pair's images lazily
         image = check_image(image, "image")
         # the point matcher's per-image features (sparse matchers), at the default size
         hits = self._part("matcher", self.conf["matcher"], None).prepare(
@@ -288,26 +307,48 @@ class Pipeline:
               area_conf: Mapping[str, Any] | None = None,
               fusion_conf: Mapping[str, Any] | None = None,
               segmenter: str | None = None, segmenter_conf: Mapping[str, Any] | None = None,
-              estimator: str | None = None, estimator_threshold: float | None = None
-              ) -> MatchResult:
+              estimator: str | None = None, estimator_threshold: float | None = None,
+              auto_conf: Mapping[str, Any] | None = None) -> MatchResult:
         """Match one pair.  ``estimator``: ``"opencv"`` (MAGSAC++) or ``"poselib"``
         (LO-RANSAC) for the pose or F; ``estimator_threshold``: its inlier threshold in
         pixels at ``size`` for E, full-image pixels for F (None: the estimator's default,
-        :data:`a2pm.geometry.DEFAULT_THRESHOLDS`)."""
-        options = self._options(area, matcher, size, max_matches, estimator, estimator_threshold)
+        :data:`a2pm.geometry.DEFAULT_THRESHOLDS`).  ``area="auto"``: the whole images are
+        matched first and the area stage runs only where that match is weak (the rule's
+        settings: ``auto_conf``, over :data:`a2pm.auto_area.default_conf`)."""
+        options = self._options(area, matcher, size, max_matches, estimator, estimator_threshold,
+                                auto_conf)
         K0, K1 = _checked_intrinsics(K0, K1)
         image0, image1 = check_image(image0, "image0"), check_image(image1, "image1")
         pm = self._part("matcher", options.matcher, matcher_conf)
-        am = None if options.area == "none" else self._part("area", options.area, area_conf)
+        am = None if options.area in ("none", "auto") else \
+            self._part("area", options.area, area_conf)
         timer = _Timer()
         hits: dict[str, bool] = {}
         prepared = self._prepare_pair(image0, image1, am, pm, options.size,
                                       segmenter, segmenter_conf, timer)
-        if options.area == "none":
+        area_used, reason = options.area, None
+        if options.area in ("none", "auto"):
             with timer("point_matching"):
                 matches = match_whole(pm, image0, image1, options.size)
             matched = _PairMatches(matches)
-        else:
+        if options.area == "auto":
+            with timer("auto"):
+                area_used, reason = decide(evidence(matches, image0.shape, image1.shape,
+                                                    options.size, options.auto_conf),
+                                           options.auto_conf)
+            if area_used != "none":  # the areas pay here: segment now, not before
+                am = self._part("area", area_used, area_conf)
+                later = _Timer()
+                prepared = self._prepare_pair(image0, image1, am, pm, options.size,
+                                              segmenter, segmenter_conf, later)
+                for stage, seconds in later.timings.items():
+                    timer.timings[stage] = timer.timings.get(stage, 0.0) + seconds
+                graphs, hits = self._pair_graphs(image0, image1, prepared, segmenter,
+                                                 segmenter_conf, timer)
+                matched = self._match_by_areas(pm, am, image0, image1, graphs, options.size,
+                                               fusion_conf, timer,
+                                               matches.inside(image0.shape, image1.shape))
+        elif options.area != "none":
             graphs, hits = self._pair_graphs(image0, image1, prepared, segmenter, segmenter_conf,
                                              timer)
             matched = self._match_by_areas(pm, am, image0, image1, graphs, options.size,
@@ -321,10 +362,11 @@ class Pipeline:
                            fallback_used=matched.fallback_used,
                            n_area_pairs=matched.n_area_pairs, area_pairs=matched.area_pairs,
                            screened_out=matched.screened_out, timings=dict(timer.timings),
-                           cache_hits=hits, settings=options.settings(pm.conf))
+                           cache_hits=hits, settings=options.settings(pm.conf),
+                           area_used=area_used, auto_reason=reason)
 
     def _options(self, area, matcher, size, max_matches, estimator,
-                 estimator_threshold) -> _MatchOptions:
+                 estimator_threshold, auto_conf=None) -> _MatchOptions:
         """A match's choices, this pipeline's conf for those given as None, checked."""
         conf = self.conf
         options = _MatchOptions(area=conf["area"] if area is None else area,
@@ -334,6 +376,10 @@ class Pipeline:
                                 estimator=conf["estimator"] if estimator is None else estimator,
                                 estimator_threshold=estimator_threshold)
         options.check()
+        if auto_conf is not None and options.area != "auto":
+            raise ConfigError("auto_conf is for area='auto'", field="auto_conf")
+        if options.area == "auto":
+            options = replace(options, auto_conf=make_auto_conf(auto_conf))
         return options
 
     def _prepare_pair(self, image0, image1, am, pm, size: int, segmenter, segmenter_conf,
@@ -360,15 +406,19 @@ class Pipeline:
         return (graph0, graph1), {"segmentation0": hit0, "segmentation1": hit1}
 
     def _match_by_areas(self, pm, am, image0, image1, graphs, size: int,
-                        fusion_conf: Mapping[str, Any] | None, timer: _Timer) -> _PairMatches:
+                        fusion_conf: Mapping[str, Any] | None, timer: _Timer,
+                        global_matches: Matches | None = None) -> _PairMatches:
         """The area stage (``am``'s pairs of the two graphs) and the point / fusion stage
-        (:class:`a2pm.fusion.AreaFusion` with ``pm``), the stages timed in ``timer``."""
+        (:class:`a2pm.fusion.AreaFusion` with ``pm``), the stages timed in ``timer``.
+        ``global_matches``: the whole-image matches when already made (else the fusion
+        makes them when it needs them)."""
         with timer("area_matching"):
             pairs = am.match_areas(image0, image1, *graphs)
         n_pairs = len(pairs)
         fusion = self._part("fusion", "gam", {"size": size, "global_size": size,
                                               **(fusion_conf or {})})
-        fused: FusionResult = fusion(pm, image0, image1, pairs, timings=timer.timings)
+        fused: FusionResult = fusion(pm, image0, image1, pairs, global_matches=global_matches,
+                                     timings=timer.timings)
         passed, dropped = _split_screened(pairs, fused.screened)
         return _PairMatches(matches=fused.matches, areas=tuple(fused.areas),
                             fallback_used=fused.fallback_used, n_area_pairs=n_pairs,

@@ -92,7 +92,7 @@ def bench_match(data: str, matcher: str = "xfeat_star", area: str = "dmesa", siz
             t0 = time.perf_counter()
             r = a2pm(a, b)
             full.append(time.perf_counter() - t0)
-            n_areas.append((r.n_area_pairs, len(r.areas)))
+            n_areas.append((r.n_area_pairs, len(r.areas), r.area_used != "none"))
             for k, v in r.timings.items():
                 stages[k].append(v)
             area_s.append(r.timings.get("area_matching", 0.0))
@@ -117,8 +117,9 @@ def bench_match(data: str, matcher: str = "xfeat_star", area: str = "dmesa", siz
             "stages": {k: float(np.sum(v) / len(full)) for k, v in stages.items()},
             "n_pairs": len(images), "matcher": matcher, "area": area, "size": size,
             "matcher_seconds_per_pair": float(np.mean(bare)),
-            "area_pairs_found_per_pair": float(np.mean([n for n, _ in n_areas])),
-            "area_pairs_matched_per_pair": float(np.mean([k for _, k in n_areas])),
+            "area_pairs_found_per_pair": float(np.mean([n for n, _, _ in n_areas])),
+            "area_pairs_matched_per_pair": float(np.mean([k for _, k, _ in n_areas])),
+            "areas_share": float(np.mean([ran for _, _, ran in n_areas])),
             "max_areas": fusion_conf.get("max_areas", fusion_defaults["max_areas"]),
             "crop_keypoints": crop_kp, "cache": stats, **extra_whole, **extra}
 

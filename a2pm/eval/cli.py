@@ -9,6 +9,7 @@ import sys
 import tempfile
 from pathlib import Path
 
+from ..auto_area import parse_auto_conf
 from ..errors import ConfigError
 from ..geometry import ESTIMATORS
 from ..point_matchers import available_matchers, get_matcher
@@ -51,6 +52,9 @@ def _matcher_conf(args) -> dict:
 
 def cmd_eval(args) -> int:
     check_eval_args(args.area, args.size, args.estimator, args.estimator_threshold)
+    auto_conf = parse_auto_conf(args.auto_conf)
+    if auto_conf is not None and args.area != "auto":
+        raise ConfigError("--auto-conf is for --area auto", field="auto_conf")
     sets = find_sets(args.data)          # validates every manifest before any work
     if args.json:
         out = Path(args.json)
@@ -60,7 +64,8 @@ def cmd_eval(args) -> int:
     pipeline = _pipeline(args) if args.area != "none" else None
     results = [evaluate_set(s, matcher, size=args.size, area=args.area,
                             progress=not args.no_progress, pipeline=pipeline,
-                            estimator=args.estimator, estimator_threshold=args.estimator_threshold)
+                            estimator=args.estimator, estimator_threshold=args.estimator_threshold,
+                            auto_conf=auto_conf)
                for s in sets]
     md = args.markdown
     for r in results:
@@ -125,7 +130,10 @@ def register(commands, bench) -> None:
     p = commands.add_parser("eval", help="evaluate a point matcher on sets with ground truth")
     p.add_argument("--data", required=True, help="a set folder (with pairs.jsonl) or a folder of sets")
     p.add_argument("--matcher", required=True, choices=available_matchers())
-    p.add_argument("--area", default="none", choices=AREA_METHODS)
+    p.add_argument("--area", default="none", choices=AREA_METHODS,
+                   help="area method; auto: the areas only where the whole-image match is weak")
+    p.add_argument("--auto-conf", metavar="JSON", default=None,
+                   help="with --area auto: the rule's settings (a2pm/auto_area.py)")
     p.add_argument("--size", type=positive_int, default=640,
                    help="longer image side in pixels for the point matcher (default 640)")
     p.add_argument("--max-keypoints", type=positive_int, default=None,

@@ -151,10 +151,15 @@ def _pose_summary(rows: list[dict]) -> dict:
 
 def summarize(kind: str, rows: list[dict], has_depth: bool = False) -> dict:
     """Aggregate per-pair rows (each with a ``source``) into the summary of a set;
-    area methods' rows (with ``n_areas``) add AOR / AMP@0.6 / ACR."""
+    area methods' rows (with ``n_areas``) add AOR / AMP@0.6 / ACR over those rows;
+    ``area="auto"`` rows (with ``area_used``) add ``areas_share``, the share of pairs on
+    which the rule ran the area stage."""
     out = _kind_summary(kind, rows, has_depth)
-    if rows and "n_areas" in rows[0]:
-        out.update(area_summary(rows))
+    area_rows = [r for r in rows if "n_areas" in r]
+    if area_rows:
+        out.update(area_summary(area_rows))
+    if rows and "area_used" in rows[0]:
+        out["areas_share"] = float(np.mean([r["area_used"] != "none" for r in rows]))
     return out
 
 

@@ -85,6 +85,29 @@ def _versus_plain_table(results: list[dict]) -> str:
     return format_table(headers, rows, True) + "\n\n" + "; ".join(tally) + "."
 
 
+def _auto_table(results: list[dict]) -> str:
+    """Per ``area="auto"`` run: AUC@10 beside plain's and DMESA's (same matcher, size,
+    estimator) and the share of pairs on which the rule ran the area stage."""
+    def key(r):
+        return Path(r["data"]).name, r["matcher"], r["size"], r.get("estimator", "opencv")
+    by = {(key(r), r["area"]): r for r in results if r["kind"] == "pose"}
+    rows = []
+    for (k, area), r in by.items():
+        if area != "auto":
+            continue
+        none, dmesa = by.get((k, "none")), by.get((k, "dmesa"))
+        auc = [x and x["summary"].get("auc10") for x in (none, dmesa, r)]
+        best = max((a for a in auc[:2] if a is not None), default=None)
+        rows.append([*k[:3], *auc, None if best is None else auc[2] - best,
+                     r["summary"].get("areas_share"),
+                     none and r["seconds_per_pair"] / none["seconds_per_pair"]])
+    if not rows:
+        return ""
+    headers = ["set", "matcher", "size", "none", "dmesa", "auto", "auto - best of both",
+               "areas share", "time x plain"]
+    return format_table(headers, rows, True)
+
+
 def _diagnostics_table(results: list[dict]) -> str:
     """Per area run: what each stage did, judged against the ground truth (a2pm.eval.area_truth)."""
     runs = [r for r in results if r["area"] != "none" and "fallback_share" in r["summary"]]
@@ -178,6 +201,12 @@ def render_results_page(results: list[dict], command: str, not_run: list[str] = 
                   f"`{d['matcher']}`, size {d['size']}, estimator `{d['estimator']}` "
                   "(`a2pm.pipeline.Pipeline.default_conf`; the README says why).", "",
                   combinations, ""]
+    auto = _auto_table(results)
+    if auto:
+        lines += ["## `area=\"auto\"`: the areas only where the whole-image match is weak", "",
+                  "AUC@10 of plain (`none`), DMESA and `auto` with the same matcher; `areas "
+                  "share`: the pairs on which the rule (`a2pm/auto_area.py`, README \"Defaults\") "
+                  "ran DMESA, the others answered with the whole-image match.", "", auto, ""]
     diagnostics = _diagnostics_table(results)
     if diagnostics:
         lines += ["## What each stage did", "",

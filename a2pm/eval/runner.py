@@ -25,7 +25,7 @@ from .metrics import area_metrics, pair_metrics, summarize
 __all__ = ["AREA_METHODS", "evaluate_set", "json_safe"]
 
 #: area methods the evaluation accepts
-AREA_METHODS = ("none", "dmesa", "mesa")
+AREA_METHODS = ("none", "dmesa", "mesa", "auto")
 
 
 def check_eval_args(area: str, size: int, estimator: str = "opencv",
@@ -69,7 +69,7 @@ def json_safe(value):
 
 def evaluate_set(evalset: EvalSet, matcher: PointMatcher, size: int = 640, area: str = "none",
                  progress: bool = True, pipeline=None, estimator: str = "opencv",
-                 estimator_threshold: float | None = None) -> dict:
+                 estimator_threshold: float | None = None, auto_conf=None) -> dict:
     """Evaluate ``matcher`` (alone, or inside ``area`` pairs) on every pair of ``evalset``.
 
     ``pipeline``: the :class:`a2pm.pipeline.Pipeline` to run area methods with (its
@@ -79,9 +79,17 @@ def evaluate_set(evalset: EvalSet, matcher: PointMatcher, size: int = 640, area:
     matcher's per-image products (:meth:`a2pm.pipeline.Pipeline.prepare`).
     ``estimator`` / ``estimator_threshold``: the robust estimator of the judged model
     (:mod:`a2pm.geometry`), the same for plain and A2PM matches.
+    ``area="auto"``: the pipeline decides per pair (:mod:`a2pm.auto_area`, ``auto_conf``);
+    its per-image products are prepared for the area method the rule would run, and each
+    row says what ran (``area_used``) and why (``auto_reason``).  Plain rows carry the same
+    figures of the whole-image match (``evidence``), the rule's input.
     """
     check_eval_args(area, size, estimator, estimator_threshold)
+    from ..auto_area import evidence, make_auto_conf
     from ..pipeline import Pipeline, match_whole  # the pipeline imports every model
+
+    auto = make_auto_conf(auto_conf)
+    prepared_area = auto["area"] if area == "auto" else area
 
     if area != "none" and pipeline is None:
         pipeline = Pipeline(device=matcher.device)
@@ -90,7 +98,8 @@ def evaluate_set(evalset: EvalSet, matcher: PointMatcher, size: int = 640, area:
         if area == "none":
             return match_whole(matcher, image0, image1, size)
         return pipeline.match(image0, image1, area=area, matcher=matcher.name, size=size,
-                              matcher_conf=dict(matcher.conf))
+                              matcher_conf=dict(matcher.conf),
+                              **({"auto_conf": auto_conf} if area == "auto" else {}))
 
     rows = []
     warmed = False
@@ -102,8 +111,8 @@ def evaluate_set(evalset: EvalSet, matcher: PointMatcher, size: int = 640, area:
             run(image0, image1)
             warmed = True
         if area != "none":  # per-image products (segmentation, descriptor maps) are cached
-            pipeline.prepare(image0, area)  # before the clock starts, as for a service that
-            pipeline.prepare(image1, area)  # saw the images before: they cost once per image
+            pipeline.prepare(image0, prepared_area)  # before the clock starts, as for a service
+            pipeline.prepare(image1, prepared_area)  # that saw the images: once per image
         t0 = time.perf_counter()
         result = run(image0, image1)
         seconds = time.perf_counter() - t0
@@ -113,7 +122,11 @@ def evaluate_set(evalset: EvalSet, matcher: PointMatcher, size: int = 640, area:
         row = {"id": pair.id, "source": pair.source, "n_matches": len(matches), "seconds": seconds}
         row.update(pair_metrics(pair, matches, s0, s1, image0.shape[1::-1], depth0,
                                 estimator, estimator_threshold))
-        if area != "none":
+        if area == "none":
+            row["evidence"] = evidence(matches, image0.shape, image1.shape, size, auto)
+        elif area == "auto":
+            row["area_used"], row["auto_reason"] = result.area_used, result.auto_reason
+        if area != "none" and result.area_used != "none":
             row.update(area_metrics(pair, result.areas, image0.shape, image1.shape, depth0,
                                     proposals=result.area_pairs, fallback=result.fallback_used,
                                     screened_out=result.screened_out))

@@ -1,0 +1,120 @@
+"""Fit ``area="auto"``'s thresholds (a2pm/auto_area.py) on half of the dev pose sets' pairs.
+
+Offline: for every pair, the plain run's evidence (``evidence`` of the per-pair records of
+``a2pm eval --area none``) and the pose errors of the plain and the DMESA runs; a rule
+"areas when n_inliers < a or inlier_ratio < b or coverage < c or mean_confidence < d"
+picks DMESA's error where it fires, plain's elsewhere.  The thresholds are chosen on the
+even-indexed pairs of every set (the highest mean AUC@10 over sets and matchers; ties: the
+fewest pairs with areas), and reported on the odd ones and on all.  One rule for every set.
+
+    python scripts/fit_auto_rule.py --evidence /tmp/autofit --runs docs/runs
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+from pathlib import Path
+
+import numpy as np
+
+from a2pm.geometry import pose_auc
+
+SETS = ("indoor", "kitti00", "rgbd", "strecha", "temple")
+MATCHERS = ("aliked_lightglue", "xfeat_lighterglue")
+GRID = {"min_inliers": [0, 25, 50, 75, 100, 125, 150, 200, 250, 300, 400, 500],
+        "min_inlier_ratio": [0.0, 0.3, 0.4, 0.5, 0.55, 0.6, 0.65, 0.7, 0.75, 0.8],
+        "min_coverage": [0.0, 0.1, 0.2, 0.25, 0.3, 0.35, 0.4, 0.45, 0.5, 0.6],
+        "min_mean_confidence": [0.0, 0.2, 0.3, 0.4, 0.5, 0.6]}
+FIGURE = {"min_inliers": "n_inliers", "min_inlier_ratio": "inlier_ratio",
+          "min_coverage": "coverage", "min_mean_confidence": "mean_confidence"}
+
+
+def load(evidence: Path, runs: Path) -> dict:
+    """(set, matcher) -> arrays: figures per threshold key, err_none, err_dmesa."""
+    out = {}
+    for s, m in itertools.product(SETS, MATCHERS):
+        ev = evidence / f"{s}__{m}__none__640.json"
+        dm = runs / f"{s}__{m}__dmesa__640.json"
+        if not (ev.is_file() and dm.is_file()):
+            print(f"missing {s} {m}: {'' if ev.is_file() else ev} {'' if dm.is_file() else dm}")
+            continue
+        plain, dmesa = json.loads(ev.read_text())["pairs"], json.loads(dm.read_text())["pairs"]
+        assert [p["id"] for p in plain] == [p["id"] for p in dmesa], (s, m)
+        err = lambda rows: np.array([np.inf if r["err_pose"] is None else r["err_pose"]
+                                     for r in rows])
+        out[s, m] = {"figures": {k: np.array([p["evidence"][f] for p in plain])
+                                 for k, f in FIGURE.items()},
+                     "none": err(plain), "dmesa": err(dmesa)}
+    return out
+
+
+def fires(data: dict, rule: dict) -> np.ndarray:
+    return np.any([data["figures"][k] < v for k, v in rule.items()], axis=0)
+
+
+def auc10(errors) -> float:
+    return 100.0 * pose_auc(errors, (10,))[0] if len(errors) else float("nan")
+
+
+def score(table: dict, rule: dict, half) -> tuple[float, float, dict]:
+    """Mean AUC@10 of auto over (set, matcher), share of pairs with areas, per-combo rows."""
+    rows, ran = {}, []
+    for key, d in table.items():
+        idx = np.arange(len(d["none"]))
+        idx = idx if half is None else idx[idx % 2 == half]
+        f = fires(d, rule)[idx]
+        auto = np.where(f, d["dmesa"][idx], d["none"][idx])
+        rows[key] = (auc10(d["none"][idx]), auc10(d["dmesa"][idx]), auc10(auto), float(f.mean()))
+        ran.extend(f)
+    return float(np.mean([r[2] for r in rows.values()])), float(np.mean(ran)), rows
+
+
+def fit(table: dict, keys) -> dict:
+    best = None
+    for values in itertools.product(*(GRID[k] for k in keys)):
+        rule = dict(zip(keys, values))
+        mean, share, _ = score(table, rule, 0)
+        cand = (round(mean, 6), -share)
+        if best is None or cand > best[0]:
+            best = (cand, rule)
+    return best[1]
+
+
+def report(table: dict, rule: dict, label: str) -> None:
+    print(f"\n### {label}: {rule}")
+    print("| half | set | matcher | none | dmesa | auto | areas share |\n|---|---|---|---|---|---|---|")
+    for half, name in ((0, "fit (even)"), (1, "held out (odd)"), (None, "all")):
+        mean, share, rows = score(table, rule, half)
+        for (s, m), (n, d, a, sh) in rows.items():
+            print(f"| {name} | {s} | {m} | {n:.1f} | {d:.1f} | {a:.1f} | {sh:.2f} |")
+        for m in MATCHERS:
+            sel = [v for (s, mm), v in rows.items() if mm == m]
+            print(f"| {name} | mean | {m} | {np.mean([v[0] for v in sel]):.1f} | "
+                  f"{np.mean([v[1] for v in sel]):.1f} | {np.mean([v[2] for v in sel]):.1f} | "
+                  f"{np.mean([v[3] for v in sel]):.2f} |")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--evidence", required=True, help="folder of the plain runs with evidence")
+    ap.add_argument("--runs", default="docs/runs", help="folder of the DMESA runs")
+    args = ap.parse_args()
+    table = load(Path(args.evidence), Path(args.runs))
+    print(f"{len(table)} (set, matcher) combinations")
+    for keys in (["min_inliers"], ["min_inlier_ratio"], ["min_coverage"],
+                 ["min_mean_confidence"], ["min_inliers", "min_inlier_ratio"],
+                 ["min_inliers", "min_coverage"], ["min_inlier_ratio", "min_coverage"],
+                 ["min_inliers", "min_inlier_ratio", "min_coverage"]):
+        rule = fit(table, keys)
+        fit_mean, share, _ = score(table, rule, 0)
+        held, hshare, _ = score(table, rule, 1)
+        print(f"{'+'.join(keys):45s} {rule}  fit {fit_mean:.2f} ({share:.2f} areas)  "
+              f"held out {held:.2f} ({hshare:.2f})")
+    for keys in (["min_inliers", "min_inlier_ratio", "min_coverage"],):
+        report(table, fit(table, keys), "+".join(keys))
+
+
+if __name__ == "__main__":
+    main()
