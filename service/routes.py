@@ -26,7 +26,7 @@ from starlette.concurrency import run_in_threadpool
 from .errors import InvalidInput, InvalidOption, NotFound, NotReady, Unauthorized, error_body
 from .images import decode_upload
 from .metrics import CONTENT_TYPE_LATEST
-from .schemas import (AREAS, COORDINATES, MATCHERS, ErrorResponse, HealthResponse, ImageResponse,
+from .schemas import (MATCH_AREAS, COORDINATES, MATCHERS, ErrorResponse, HealthResponse, ImageResponse,
                       InfoResponse, MatchOptions, MatchResponse)
 
 __all__ = ["router"]
@@ -215,6 +215,7 @@ async def match(request: Request,
                    "window1": r.get("window1") and list(map(float, r["window1"]))}
                   for r in out["areas"]],
         "n_area_pairs": out["n_area_pairs"], "fallback_used": out["fallback_used"],
+        "area_used": out.get("area_used", kwargs["area"]), "auto_reason": out.get("auto_reason"),
         "pose": {"model": pose["model"],
                  "R": None if pose["R"] is None else pose["R"].tolist(),
                  "t": None if pose["t"] is None else pose["t"].tolist(),
@@ -224,6 +225,7 @@ async def match(request: Request,
         "cache_hits": out["cache_hits"], "settings": {**out["settings"], **{
             k: v for k, v in (("K0", kwargs["K0"]), ("K1", kwargs["K1"]),
                               ("area_conf", kwargs["area_conf"]),
+                              ("auto_conf", kwargs.get("auto_conf")),
                               ("fusion_conf", kwargs["fusion_conf"])) if v is not None}},
         "versions": out["versions"], "worker_pid": out["pid"],
     }
@@ -238,13 +240,16 @@ async def upload(request: Request,
                  image: UploadFile = File(description="the image file (as for /v1/match)"),
                  area: str | None = Form(None, description="area method whose per-image products "
                                          "(segmentation, dense descriptor maps) to compute now: "
-                                         f"{' or '.join(AREAS)}; default: the service's")):
+                                         f"{' or '.join(MATCH_AREAS)} ('auto': the point "
+                                         "features only, the areas' when a match asks); "
+                                         "default: the service's")):
     """Decode, keep and prepare one image; answers its content id."""
     request.state.t0 = t0 = time.monotonic()
     settings = request.app.state.settings
     area = area or settings.area
-    if area not in AREAS:
-        raise InvalidOption(f"area must be one of {', '.join(AREAS)}, got {area!r}", field="area")
+    if area not in MATCH_AREAS:
+        raise InvalidOption(f"area must be one of {', '.join(MATCH_AREAS)}, got {area!r}",
+                            field="area")
     img = await _read(image, "image", request)
     key = await run_in_threadpool(request.app.state.images.put, img)  # Redis: a round trip
     out = await request.app.state.engine.run("prepare", {"image": img, "area": area},
@@ -274,7 +279,7 @@ async def info(request: Request):
     s = request.app.state.settings
     engine = request.app.state.engine
     import a2pm
-    return {"matchers": list(MATCHERS), "area_methods": list(AREAS),
+    return {"matchers": list(MATCHERS), "area_methods": list(MATCH_AREAS),
             "defaults": {"area": s.area, "matcher": s.matcher, "size": s.size,
                          "estimator": s.estimator},
             "limits": limits(s),

@@ -14,16 +14,21 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from a2pm.area_matchers import available_area_matchers
+from a2pm.auto_area import make_auto_conf
+from a2pm.errors import ConfigError
 from a2pm.point_matchers import available_matchers
 
 __all__ = ["MatchOptions", "MatchResponse", "LocalizeOptions", "LocalizeResponse", "MapOut",
            "MapsResponse", "MapUploadResponse", "ImageResponse", "InfoResponse", "ErrorResponse",
-           "HealthResponse", "MATCHERS", "AREAS", "COORDINATES"]
+           "HealthResponse", "MATCHERS", "AREAS", "MATCH_AREAS", "COORDINATES"]
 
 MATCHERS = tuple(available_matchers())
 AREAS = tuple(available_area_matchers())
 MatcherName = Literal[MATCHERS]  # type: ignore[valid-type]
 AreaName = Literal[AREAS]  # type: ignore[valid-type]
+#: what a match's area may be: the area methods and "auto" (a2pm.auto_area)
+MATCH_AREAS = (*AREAS, "auto")
+MatchAreaName = Literal[MATCH_AREAS]  # type: ignore[valid-type]
 COORDINATES = ("pixels of the image as sent (EXIF orientation applied), x right, y down, "
                "the centre of the top-left pixel at (0, 0)")
 
@@ -47,9 +52,15 @@ class MatchOptions(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    area: AreaName | None = Field(None, description="area method: 'dmesa' (A2PM, dense area matching), "
-                                                    "'mesa' (A2PM, graph-cut area matching) or 'none' "
-                                                    "(plain whole-image matching); default: the service's")
+    area: MatchAreaName | None = Field(
+        None, description="area method: 'dmesa' (A2PM, dense area matching), 'mesa' (A2PM, "
+        "graph-cut area matching), 'none' (plain whole-image matching) or 'auto' (the whole "
+        "images first, the areas only where that match is weak: the answer's area_used and "
+        "auto_reason say what ran and why); default: the service's")
+    auto_conf: dict[str, Any] | None = Field(
+        None, description="area 'auto' only: the rule's settings over its defaults (area: "
+        "dmesa or mesa, min_inliers, min_inlier_ratio, min_coverage, f_threshold_px, grid; "
+        "a2pm/auto_area.py)")
     matcher: MatcherName | None = Field(None, description="point matcher; default: the service's")
     size: int | None = Field(None, ge=32, le=4096, description="point-matcher input size: the longer "
                                                              "side of a whole image, the side of an area crop (px)")
@@ -109,7 +120,16 @@ class MatchOptions(BaseModel):
                 raise InvalidOption(f"options.mesa_max_energy applies to area 'mesa' only, but "
                                     f"area is {area!r}", field="options.mesa_max_energy")
             area_conf = {"max_energy": self.mesa_max_energy}
-        return {"area": area, "matcher": self.matcher or defaults["matcher"],
+        if self.auto_conf is not None:
+            from .errors import InvalidOption
+            if area != "auto":
+                raise InvalidOption(f"options.auto_conf applies to area 'auto' only, but area "
+                                    f"is {area!r}", field="options.auto_conf")
+            try:
+                make_auto_conf(self.auto_conf)
+            except ConfigError as exc:
+                raise InvalidOption(exc.message, field=f"options.{exc.field}") from None
+        return {"area": area, "auto_conf": self.auto_conf, "matcher": self.matcher or defaults["matcher"],
                 "size": self.size or defaults["size"], "K0": self.K0, "K1": self.K1,
                 "max_matches": self.max_matches,
                 "matcher_conf": {"max_keypoints": self.max_keypoints} if self.max_keypoints else None,
@@ -181,6 +201,12 @@ class MatchResponse(BaseModel):
     areas: list[AreaOut] = Field(description="area pairs that were point-matched; empty for area 'none'")
     n_area_pairs: int = Field(description="area pairs the area method found")
     fallback_used: bool = Field(description="no area pair was kept: the whole-image matches are returned")
+    area_used: str = Field("none", description="the area method that ran: none, dmesa or mesa "
+                                               "(with area 'auto': the rule's choice)")
+    auto_reason: dict[str, Any] | None = Field(
+        None, description="area 'auto': the whole-image match's figures (n_matches, n_inliers, "
+        "inlier_ratio, coverage, mean_confidence), the thresholds, which were weak and the "
+        "choice; null otherwise")
     pose: PoseOut
     timings: dict[str, float] = Field(description="seconds per stage, plus queue, decode, total")
     cache_hits: dict[str, bool] = Field(description="per cached product (segmentation0, ...)")

@@ -87,7 +87,7 @@ class Settings(BaseSettings):
                                          "least recently used out; a fountain-sized map takes "
                                          "~100 MB once its images are decoded")
     device: str = Field("auto", description="torch device of the workers: auto, cpu, cuda[:N]")
-    area: Literal["dmesa", "mesa", "none"] = Field(
+    area: Literal["dmesa", "mesa", "none", "auto"] = Field(
         "none", description="default area method (Pipeline.default_conf: the best measured at "
                             "<= 3 s a pair, docs/results.md)")
     matcher: str = Field("aliked_lightglue",
@@ -97,7 +97,8 @@ class Settings(BaseSettings):
         "opencv", description="default robust estimator of the pose / F (Pipeline.default_conf)")
     warmup: bool = Field(True, description="each worker runs one small match before it is ready")
     warmup_area: Literal["dmesa", "mesa", "none"] | None = Field(
-        None, description="area method of the warm-up match (default: the default area)")
+        None, description="area method of the warm-up match (default: the default area; for "
+                          "'auto' the area method its rule runs, so that its models are loaded)")
     warmup_matcher: str | None = Field(None, description="matcher of the warm-up (default: the default)")
     engine: Literal["embedded", "ray"] = Field(
         "embedded", description="what runs the jobs: embedded (worker processes of this machine) "

@@ -66,7 +66,8 @@ def _run_match(pipeline, payload: dict) -> dict:
                        size=o["size"], K0=o.get("K0"), K1=o.get("K1"),
                        max_matches=o.get("max_matches"), matcher_conf=o.get("matcher_conf"),
                        area_conf=o.get("area_conf"), fusion_conf=o.get("fusion_conf"),
-                       estimator=o.get("estimator"), estimator_threshold=o.get("estimator_threshold"))
+                       estimator=o.get("estimator"), estimator_threshold=o.get("estimator_threshold"),
+                       auto_conf=o.get("auto_conf"))
     seconds = time.perf_counter() - t0
     m = r.matches
     pose = {"model": "essential" if o.get("K0") is not None else "fundamental",
@@ -78,6 +79,7 @@ def _run_match(pipeline, payload: dict) -> dict:
     return {"points0": m.points0, "points1": m.points1, "confidence": m.confidence,
             "areas": [a.to_dict() for a in r.areas], "pose": pose,
             "fallback_used": bool(r.fallback_used), "n_area_pairs": int(r.n_area_pairs),
+            "area_used": r.area_used, "auto_reason": r.auto_reason,
             "timings": {**r.timings, "pipeline": seconds}, "cache_hits": dict(r.cache_hits),
             "settings": dict(r.settings), "versions": _versions(pipeline)}
 
@@ -124,8 +126,11 @@ def build_pipeline(settings: dict, threads: int):
         a, b = warmup_images()
         matcher = settings["warmup_matcher"] or settings["matcher"]
         try:
-            pipeline.match(a, b, area=settings["warmup_area"] or settings["area"],
-                           matcher=matcher, size=min(settings["size"], 320))
+            area = settings["warmup_area"] or settings["area"]
+            if area == "auto":  # the synthetic pair may not need areas: load them anyway
+                from a2pm.auto_area import default_conf as auto_default
+                area = auto_default["area"]
+            pipeline.match(a, b, area=area, matcher=matcher, size=min(settings["size"], 320))
         except A2PMError:
             raise  # a missing model or a bad setting: this worker cannot serve
         except Exception as exc:  # noqa: BLE001 - the synthetic pair tripped something:

@@ -63,7 +63,10 @@ class Pose:
 
 @dataclass(frozen=True)
 class MatchResult:
-    """``points0``/``points1``: N x 2 float64 pixels; ``confidence``: N in [0, 1]."""
+    """``points0``/``points1``: N x 2 float64 pixels; ``confidence``: N in [0, 1].
+    ``area_used``: the area method that ran (``none``, ``dmesa``, ``mesa``; with
+    ``area="auto"`` the service's choice); ``auto_reason``: for ``auto``, the figures of the
+    whole-image match, the thresholds and which were weak (else None)."""
 
     points0: np.ndarray
     points1: np.ndarray
@@ -79,6 +82,8 @@ class MatchResult:
     settings: dict = field(default_factory=dict)
     versions: dict = field(default_factory=dict)
     raw: dict = field(default_factory=dict, repr=False)
+    area_used: str = "none"
+    auto_reason: Optional[dict] = None
 
     def __len__(self) -> int:
         return len(self.points0)
@@ -101,7 +106,8 @@ class MatchResult:
         return cls(pts(m["points0"]), pts(m["points1"]), np.asarray(m["confidence"], dtype=np.float64),
                    areas, pose, ImageRef.from_json(d["image0"]), ImageRef.from_json(d["image1"]),
                    bool(d.get("fallback_used")), int(d.get("n_area_pairs", 0)), dict(d.get("timings", {})),
-                   dict(d.get("cache_hits", {})), dict(d.get("settings", {})), dict(d.get("versions", {})), d)
+                   dict(d.get("cache_hits", {})), dict(d.get("settings", {})), dict(d.get("versions", {})), d,
+                   area_used=d.get("area_used", "none"), auto_reason=d.get("auto_reason"))
 
 
 @dataclass(frozen=True)

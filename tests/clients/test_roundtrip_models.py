@@ -77,6 +77,25 @@ def test_mesa_through_the_client(server, row, data_dir):
         assert strict.settings["area_conf"] == {"max_energy": 0.0}
 
 
+def test_auto_through_the_client(server, row, data_dir):
+    """area="auto" and its settings pass through: the answer says what ran and why."""
+    root = data_dir / "rgbd"
+    with Client(server.url) as c:
+        assert "auto" in c.info()["area_methods"]
+        forced = c.match(root / row["image0"], root / row["image1"], area="auto",
+                         auto_conf={"min_inliers": 100000}, K0=row["K0"], K1=row["K1"])
+        assert forced.settings["area"] == "auto" and forced.area_used == "dmesa"
+        assert forced.auto_reason["weak"] == ["n_inliers"] and forced.areas
+        assert forced.auto_reason["thresholds"]["min_inliers"] == 100000
+        check_pose(forced, row)
+        skipped = c.match(root / row["image0"], root / row["image1"], area="auto",
+                          auto_conf={"min_inliers": 0, "min_inlier_ratio": 0.0,
+                                     "min_coverage": 0.0})
+        assert skipped.area_used == "none" and skipped.auto_reason["weak"] == []
+        assert skipped.areas == () and "segmentation" not in skipped.timings
+        assert skipped.auto_reason["figures"]["n_matches"] == len(skipped)
+
+
 def test_estimator_through_the_client(server, row, data_dir):
     """options.estimator / estimator_threshold reach the pipeline and come back in settings."""
     root = data_dir / "rgbd"

@@ -47,6 +47,25 @@ def test_good_request_answers_matches(http, files):
     body = r.json()
     assert body["matches"]["count"] > 50 and body["pose"]["model"] == "fundamental"
     assert body["settings"]["area"] == "none" and body["settings"]["matcher"] == "sift"
+    assert body["area_used"] == "none" and body["auto_reason"] is None
+
+
+def test_area_auto_says_what_ran_and_why(http, files):
+    r = http.post("/v1/match", files=files, data={"options": json.dumps({"area": "auto"})})
+    assert r.status_code == 200, r.text
+    body = r.json()
+    # a textured pair under a homography: a strong whole-image match, no areas
+    assert body["settings"]["area"] == "auto" and body["area_used"] == "none"
+    reason = body["auto_reason"]
+    assert reason["weak"] == [] and reason["area_used"] == "none"
+    assert reason["figures"]["n_inliers"] >= reason["thresholds"]["min_inliers"]
+    assert reason["figures"]["n_matches"] == body["matches"]["count"]
+    assert body["areas"] == [] and "segmentation" not in body["timings"]
+    # the rule's settings pass through and show in the answer
+    opts = {"area": "auto", "auto_conf": {"min_coverage": 0.0, "min_inliers": 20}}
+    body = http.post("/v1/match", files=files, data={"options": json.dumps(opts)}).json()
+    assert body["auto_reason"]["thresholds"]["min_inliers"] == 20
+    assert body["settings"]["auto_conf"] == {"min_coverage": 0.0, "min_inliers": 20}
 
 
 def test_api_key_is_needed_but_probes_stay_open(server, files):
@@ -107,7 +126,11 @@ def test_too_many_pixels_is_413_before_decoding(http, files):
 
 
 @pytest.mark.parametrize("options,field,needle", [
-    ({"area": "magic"}, "options.area", "'dmesa', 'mesa' or 'none'"),
+    ({"area": "magic"}, "options.area", "'dmesa', 'mesa', 'none' or 'auto'"),
+    ({"area": "auto", "auto_conf": {"min_inlier": 3}}, "options.auto_conf.min_inlier",
+     "allowed: area, f_threshold_px"),
+    ({"area": "auto", "auto_conf": {"area": "none"}}, "options.auto_conf.area", "dmesa, mesa"),
+    ({"area": "none", "auto_conf": {"min_inliers": 3}}, "options.auto_conf", "'auto' only"),
     ({"matcher": "superglue"}, "options.matcher", "'sift'"),
     ({"size": 0}, "options.size", "32"),
     ({"max_matches": -3}, "options.max_matches", "1"),
@@ -185,7 +208,8 @@ def test_unknown_route_has_the_error_shape(http):
 def test_info_and_metrics(http, server):
     info = http.get("/v1/info").json()
     assert info["engine"] == server.engine
-    assert "sift" in info["matchers"] and info["area_methods"] == ["dmesa", "mesa", "none"]
+    assert "sift" in info["matchers"]
+    assert info["area_methods"] == ["dmesa", "mesa", "none", "auto"]
     assert info["limits"]["max_pixels"] == 1_000_000 and info["auth"] is True
     assert all(w["pid"] for w in info["workers"])
     text = http.get("/metrics").text

@@ -26,6 +26,9 @@ def test_match_result_of_a_worker(tmp_path):
     out = _run_match(pipeline, {"image0": a, "image1": b, "options": {**opts, "K0": K, "K1": K}})
     assert out["pose"]["model"] == "essential" and out["pose"]["R"].shape == (3, 3)
     assert out["versions"]["a2pm"] and out["settings"]["matcher"] == "sift"
+    assert out["area_used"] == "none" and out["auto_reason"] is None
+    out = _run_match(pipeline, {"image0": a, "image1": b, "options": {**opts, "area": "auto"}})
+    assert out["area_used"] == "none" and out["auto_reason"]["figures"]["n_matches"] == n
 
 
 def test_fusion_options_reach_the_pipeline_as_its_fusion_conf():
