@@ -7,7 +7,11 @@ picks DMESA's error where it fires, plain's elsewhere.  The thresholds are chose
 even-indexed pairs of every set (the highest mean AUC@10 over sets and matchers; ties: the
 fewest pairs with areas), and reported on the odd ones and on all.  One rule for every set.
 
-    python scripts/fit_auto_rule.py --evidence /tmp/autofit --runs docs/runs
+    python scripts/fit_auto_rule.py --evidence /tmp/autofit --runs docs/runs [--rule JSON]
+
+Figures come from a plain run with ``evidence`` (``--evidence``, then ``--runs``) or else
+from the auto run of the set (``auto_reason``: the same figures, made before the rule);
+the pose errors of plain and DMESA from ``--runs``.
 """
 
 from __future__ import annotations
@@ -31,22 +35,38 @@ FIGURE = {"min_inliers": "n_inliers", "min_inlier_ratio": "inlier_ratio",
           "min_coverage": "coverage", "min_mean_confidence": "mean_confidence"}
 
 
+def _figures(evidence: Path, runs: Path, s: str, m: str):
+    """Per pair, the plain match's figures: a plain run's ``evidence`` (``--evidence`` first,
+    then ``--runs``) or an auto run's ``auto_reason`` (the same figures, made before the rule)."""
+    for path in (evidence / f"{s}__{m}__none__640.json", runs / f"{s}__{m}__none__640.json"):
+        if path.is_file():
+            rows = json.loads(path.read_text())["pairs"]
+            if rows and "evidence" in rows[0]:
+                return [r["id"] for r in rows], [r["evidence"] for r in rows], str(path)
+    path = runs / f"{s}__{m}__auto__640.json"
+    if path.is_file():
+        rows = json.loads(path.read_text())["pairs"]
+        return [r["id"] for r in rows], [r["auto_reason"]["figures"] for r in rows], str(path)
+    return None
+
+
 def load(evidence: Path, runs: Path) -> dict:
     """(set, matcher) -> arrays: figures per threshold key, err_none, err_dmesa."""
     out = {}
     for s, m in itertools.product(SETS, MATCHERS):
-        ev = evidence / f"{s}__{m}__none__640.json"
-        dm = runs / f"{s}__{m}__dmesa__640.json"
-        if not (ev.is_file() and dm.is_file()):
-            print(f"missing {s} {m}: {'' if ev.is_file() else ev} {'' if dm.is_file() else dm}")
+        plain, dm = runs / f"{s}__{m}__none__640.json", runs / f"{s}__{m}__dmesa__640.json"
+        figs = _figures(evidence, runs, s, m)
+        if figs is None or not plain.is_file() or not dm.is_file():
+            print(f"missing {s} {m}")
             continue
-        plain, dmesa = json.loads(ev.read_text())["pairs"], json.loads(dm.read_text())["pairs"]
-        assert [p["id"] for p in plain] == [p["id"] for p in dmesa], (s, m)
+        ids, figures, source = figs
+        plain, dmesa = json.loads(plain.read_text())["pairs"], json.loads(dm.read_text())["pairs"]
+        assert ids == [p["id"] for p in plain] == [p["id"] for p in dmesa], (s, m)
         err = lambda rows: np.array([np.inf if r["err_pose"] is None else r["err_pose"]
                                      for r in rows])
-        out[s, m] = {"figures": {k: np.array([p["evidence"][f] for p in plain])
-                                 for k, f in FIGURE.items()},
-                     "none": err(plain), "dmesa": err(dmesa)}
+        out[s, m] = {"figures": {k: np.array([f[name] for f in figures])
+                                 for k, name in FIGURE.items()},
+                     "none": err(plain), "dmesa": err(dmesa), "source": source}
     return out
 
 
@@ -96,13 +116,45 @@ def report(table: dict, rule: dict, label: str) -> None:
                   f"{np.mean([v[3] for v in sel]):.2f} |")
 
 
+def real_runs(table: dict, runs: Path) -> None:
+    """The real ``a2pm eval --area auto`` runs against plain and DMESA: AUC@10 per half, the
+    targets (auto >= the better of both - 1 point per set; the mean above both)."""
+    print("\n### real auto runs (docs/runs/*__auto__640.json)")
+    print("| half | set | matcher | none | dmesa | auto | auto - max | areas share |\n"
+          "|---|---|---|---|---|---|---|---|")
+    for half, name in ((0, "fit (even)"), (1, "held out (odd)"), (None, "all")):
+        means: dict[str, list] = {m: [] for m in MATCHERS}
+        for (s, m), d in table.items():
+            path = runs / f"{s}__{m}__auto__640.json"
+            if not path.is_file():
+                continue
+            rows = json.loads(path.read_text())["pairs"]
+            idx = np.arange(len(rows))
+            idx = idx if half is None else idx[idx % 2 == half]
+            auto = np.array([np.inf if rows[i]["err_pose"] is None else rows[i]["err_pose"]
+                             for i in idx])
+            ran = np.mean([rows[i]["area_used"] != "none" for i in idx])
+            n, dm, a = auc10(d["none"][idx]), auc10(d["dmesa"][idx]), auc10(auto)
+            means[m].append((n, dm, a, ran))
+            print(f"| {name} | {s} | {m} | {n:.1f} | {dm:.1f} | {a:.1f} | {a - max(n, dm):+.1f} "
+                  f"| {ran:.2f} |")
+        for m, v in means.items():
+            if v:
+                n, dm, a, ran = np.mean(v, axis=0)
+                print(f"| {name} | mean of {len(v)} | {m} | {n:.1f} | {dm:.1f} | {a:.1f} | "
+                      f"{a - max(n, dm):+.1f} | {ran:.2f} |")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--evidence", required=True, help="folder of the plain runs with evidence")
     ap.add_argument("--runs", default="docs/runs", help="folder of the DMESA runs")
+    ap.add_argument("--rule", help="also report this rule (JSON: threshold key -> value)")
     args = ap.parse_args()
     table = load(Path(args.evidence), Path(args.runs))
-    print(f"{len(table)} (set, matcher) combinations")
+    print(f"{len(table)} (set, matcher) combinations; figures from")
+    for key, d in table.items():
+        print(f"  {key}: {d['source']}")
     for keys in (["min_inliers"], ["min_inlier_ratio"], ["min_coverage"],
                  ["min_mean_confidence"], ["min_inliers", "min_inlier_ratio"],
                  ["min_inliers", "min_coverage"], ["min_inlier_ratio", "min_coverage"],
@@ -112,8 +164,11 @@ def main() -> None:
         held, hshare, _ = score(table, rule, 1)
         print(f"{'+'.join(keys):45s} {rule}  fit {fit_mean:.2f} ({share:.2f} areas)  "
               f"held out {held:.2f} ({hshare:.2f})")
-    for keys in (["min_inliers", "min_inlier_ratio", "min_coverage"],):
-        report(table, fit(table, keys), "+".join(keys))
+    keys = ["min_inliers", "min_inlier_ratio", "min_coverage"]
+    report(table, fit(table, keys), "fit now: " + "+".join(keys))
+    if args.rule:
+        report(table, json.loads(args.rule), "the given rule")
+    real_runs(table, Path(args.runs))
 
 
 if __name__ == "__main__":

@@ -57,10 +57,6 @@ class MatchOptions(BaseModel):
         "graph-cut area matching), 'none' (plain whole-image matching) or 'auto' (the whole "
         "images first, the areas only where that match is weak: the answer's area_used and "
         "auto_reason say what ran and why); default: the service's")
-    auto_conf: dict[str, Any] | None = Field(
-        None, description="area 'auto' only: the rule's settings over its defaults (area: "
-        "dmesa or mesa, min_inliers, min_inlier_ratio, min_coverage, f_threshold_px, grid; "
-        "a2pm/auto_area.py)")
     matcher: MatcherName | None = Field(None, description="point matcher; default: the service's")
     size: int | None = Field(None, ge=32, le=4096, description="point-matcher input size: the longer "
                                                              "side of a whole image, the side of an area crop (px)")
@@ -89,6 +85,10 @@ class MatchOptions(BaseModel):
         "in the images as sent for F); default: the estimator's own (opencv 0.5 px for E, "
         "poselib 1 px; 1 px for F)")
 
+    auto_conf: dict[str, Any] | None = Field(
+        None, description="area 'auto' only: the rule's settings over its defaults (area: "
+        "dmesa or mesa, min_inliers, min_inlier_ratio, min_coverage, f_threshold_px, grid; "
+        "a2pm/auto_area.py)")
     timeout_s: float | None = Field(None, gt=0, le=3600, description="this request's deadline (s, "
                                     "queue wait included; 504 past it), at most the service's")
 

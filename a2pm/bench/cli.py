@@ -47,6 +47,8 @@ def cmd_bench_match(args) -> int:
           f"(target <= 300), A2PM / plain = {out['ratio']:.2f} (target <= 2), {out['n_pairs']} pairs; "
           f"area pairs found {out['area_pairs_found_per_pair']:.1f}, point-matched "
           f"{out['area_pairs_matched_per_pair']:.1f} per pair (max_areas {out['max_areas']})")
+    if out["area"] == "auto":
+        print(f"area auto: the areas ran on {100 * out['areas_share']:.0f} % of the pairs")
     if "mesa_over_dmesa" in out:
         print()
         print(format_table(["area matching alone (warm)", "ms/pair", "x dmesa"], [

@@ -80,8 +80,9 @@ def evaluate_set(evalset: EvalSet, matcher: PointMatcher, size: int = 640, area:
     ``estimator`` / ``estimator_threshold``: the robust estimator of the judged model
     (:mod:`a2pm.geometry`), the same for plain and A2PM matches.
     ``area="auto"``: the pipeline decides per pair (:mod:`a2pm.auto_area`, ``auto_conf``);
-    its per-image products are prepared for the area method the rule would run, and each
-    row says what ran (``area_used``) and why (``auto_reason``).  Plain rows carry the same
+    nothing is prepared before the clock (an image is segmented the first time a pair of it
+    runs the areas, within that pair's seconds; later pairs find it cached), and each row
+    says what ran (``area_used``) and why (``auto_reason``).  Plain rows carry the same
     figures of the whole-image match (``evidence``), the rule's input.
     """
     check_eval_args(area, size, estimator, estimator_threshold)
@@ -89,7 +90,6 @@ def evaluate_set(evalset: EvalSet, matcher: PointMatcher, size: int = 640, area:
     from ..pipeline import Pipeline, match_whole  # the pipeline imports every model
 
     auto = make_auto_conf(auto_conf)
-    prepared_area = auto["area"] if area == "auto" else area
 
     if area != "none" and pipeline is None:
         pipeline = Pipeline(device=matcher.device)
@@ -110,9 +110,9 @@ def evaluate_set(evalset: EvalSet, matcher: PointMatcher, size: int = 640, area:
         if not warmed:  # model loading is not part of the method's time
             run(image0, image1)
             warmed = True
-        if area != "none":  # per-image products (segmentation, descriptor maps) are cached
-            pipeline.prepare(image0, prepared_area)  # before the clock starts, as for a service
-            pipeline.prepare(image1, prepared_area)  # that saw the images: once per image
+        if area not in ("none", "auto"):  # per-image products (segmentation, descriptor maps)
+            pipeline.prepare(image0, area)  # are cached before the clock starts, as for a service
+            pipeline.prepare(image1, area)  # that saw the images before: once per image
         t0 = time.perf_counter()
         result = run(image0, image1)
         seconds = time.perf_counter() - t0
