@@ -38,11 +38,13 @@ __all__ = ["default_conf", "make_auto_conf", "parse_auto_conf", "evidence", "dec
 #: the area methods the rule may run
 AREA_CHOICES = ("dmesa", "mesa")
 
+#: thresholds fit on the even-indexed pairs of the dev pose sets (scripts/fit_auto_rule.py;
+#: README, "Defaults"): the best mean AUC@10 of the rule's simulation there
 default_conf: Mapping[str, Any] = {
     "area": "dmesa",            # the area method run when the evidence is weak
-    "min_inliers": 100,         # fewer F inliers: areas
-    "min_inlier_ratio": 0.0,    # a smaller inlier share: areas (0: not looked at)
-    "min_coverage": 0.0,        # less of an image covered by inliers: areas (0: not looked at)
+    "min_inliers": 0,           # fewer F inliers: areas (0: not looked at; the fit chose 0)
+    "min_inlier_ratio": 0.7,    # a smaller inlier share: areas
+    "min_coverage": 0.5,        # less of either image's grid cells holding an inlier: areas
     "f_threshold_px": 1.0,      # F's inlier threshold, pixels at the matcher's input size
     "grid": 8,                  # coverage cells per image side
 }
