@@ -72,7 +72,8 @@ def _versus_plain_table(results: list[dict]) -> str:
                      r["area"] + ("" if run_key(r)[3] == "opencv" else f" ({run_key(r)[3]})"), label, a, b, delta,
                      verdict, relative,
                      r["seconds_per_pair"] / base["seconds_per_pair"],
-                     "screened" if "raw_precision" in r["summary"] else "before screen"])
+                     "screened" if "raw_precision" in r["summary"] else
+                     "no areas ran" if r["area"] == "auto" else "before screen"])
     if not rows:
         return ""
     headers = ["set", "matcher", "size", "area", "figure", "plain", "A2PM", "change", "",
@@ -99,12 +100,11 @@ def _auto_table(results: list[dict]) -> str:
         auc = [x and x["summary"].get("auc10") for x in (none, dmesa, r)]
         best = max((a for a in auc[:2] if a is not None), default=None)
         rows.append([*k[:3], *auc, None if best is None else auc[2] - best,
-                     r["summary"].get("areas_share"),
-                     none and r["seconds_per_pair"] / none["seconds_per_pair"]])
+                     r["summary"].get("areas_share")])
     if not rows:
         return ""
     headers = ["set", "matcher", "size", "none", "dmesa", "auto", "auto - best of both",
-               "areas share", "time x plain"]
+               "areas share"]
     return format_table(headers, rows, True)
 
 
@@ -206,7 +206,9 @@ def render_results_page(results: list[dict], command: str, not_run: list[str] = 
         lines += ["## `area=\"auto\"`: the areas only where the whole-image match is weak", "",
                   "AUC@10 of plain (`none`), DMESA and `auto` with the same matcher; `areas "
                   "share`: the pairs on which the rule (`a2pm/auto_area.py`, README \"Defaults\") "
-                  "ran DMESA, the others answered with the whole-image match.", "", auto, ""]
+                  "ran DMESA, the others answered with the whole-image match. Its time "
+                  "against plain is `a2pm bench match --area auto`'s (both in one process; the "
+                  "README gives it).", "", auto, ""]
     diagnostics = _diagnostics_table(results)
     if diagnostics:
         lines += ["## What each stage did", "",

@@ -87,6 +87,18 @@ def test_errors_mirror_the_service(client, server, synthetic_pair):
             nowhere.info()
 
 
+def test_area_auto_and_its_settings_pass_through(client, synthetic_pair):
+    a, b, H = synthetic_pair
+    r = client.match(a, b, area="auto", auto_conf={"min_inliers": 20})
+    assert r.settings["area"] == "auto" and r.area_used == "none"  # a strong match: no areas
+    assert r.auto_reason["thresholds"]["min_inliers"] == 20 and r.auto_reason["weak"] == []
+    assert r.auto_reason["figures"]["n_matches"] == len(r) and transfer_error(r, H) < 1.0
+    assert client.match(a, b).area_used == "none" and client.match(a, b).auto_reason is None
+    with pytest.raises(InvalidOption) as exc:
+        client.match(a, b, area="auto", auto_conf={"min_inlier": 3})
+    assert exc.value.field == "options.auto_conf.min_inlier"
+
+
 def test_match_many_retries_past_503(client, synthetic_pair):
     """One worker, no queue: concurrent requests get 503 and the client retries them."""
     a, b, H = synthetic_pair
