@@ -72,7 +72,8 @@ def _versus_plain_table(results: list[dict]) -> str:
                      r["area"] + ("" if run_key(r)[3] == "opencv" else f" ({run_key(r)[3]})"), label, a, b, delta,
                      verdict, relative,
                      r["seconds_per_pair"] / base["seconds_per_pair"],
-                     "screened" if "raw_precision" in r["summary"] else "before screen"])
+                     "screened" if "raw_precision" in r["summary"] else
+                     "no areas ran" if r["area"] == "auto" else "before screen"])
     if not rows:
         return ""
     headers = ["set", "matcher", "size", "area", "figure", "plain", "A2PM", "change", "",
@@ -83,6 +84,28 @@ def _versus_plain_table(results: list[dict]) -> str:
         tally.append(f"`{area}`: {verdicts.count('better')} better, {verdicts.count('worse')} "
                      f"worse, {verdicts.count('same')} the same of {len(verdicts)}")
     return format_table(headers, rows, True) + "\n\n" + "; ".join(tally) + "."
+
+
+def _auto_table(results: list[dict]) -> str:
+    """Per ``area="auto"`` run: AUC@10 beside plain's and DMESA's (same matcher, size,
+    estimator) and the share of pairs on which the rule ran the area stage."""
+    def key(r):
+        return Path(r["data"]).name, r["matcher"], r["size"], r.get("estimator", "opencv")
+    by = {(key(r), r["area"]): r for r in results if r["kind"] == "pose"}
+    rows = []
+    for (k, area), r in by.items():
+        if area != "auto":
+            continue
+        none, dmesa = by.get((k, "none")), by.get((k, "dmesa"))
+        auc = [x and x["summary"].get("auc10") for x in (none, dmesa, r)]
+        best = max((a for a in auc[:2] if a is not None), default=None)
+        rows.append([*k[:3], *auc, None if best is None else auc[2] - best,
+                     r["summary"].get("areas_share")])
+    if not rows:
+        return ""
+    headers = ["set", "matcher", "size", "none", "dmesa", "auto", "auto - best of both",
+               "areas share"]
+    return format_table(headers, rows, True)
 
 
 def _diagnostics_table(results: list[dict]) -> str:
@@ -178,6 +201,14 @@ def render_results_page(results: list[dict], command: str, not_run: list[str] = 
                   f"`{d['matcher']}`, size {d['size']}, estimator `{d['estimator']}` "
                   "(`a2pm.pipeline.Pipeline.default_conf`; the README says why).", "",
                   combinations, ""]
+    auto = _auto_table(results)
+    if auto:
+        lines += ["## `area=\"auto\"`: the areas only where the whole-image match is weak", "",
+                  "AUC@10 of plain (`none`), DMESA and `auto` with the same matcher; `areas "
+                  "share`: the pairs on which the rule (`a2pm/auto_area.py`, README \"Defaults\") "
+                  "ran DMESA, the others answered with the whole-image match. Its time "
+                  "against plain is `a2pm bench match --area auto`'s (both in one process; the "
+                  "README gives it).", "", auto, ""]
     diagnostics = _diagnostics_table(results)
     if diagnostics:
         lines += ["## What each stage did", "",
