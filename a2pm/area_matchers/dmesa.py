@@ -62,6 +62,7 @@ from .base import AreaMatch, AreaMatcher
 from .coarse import CoarseMatcher, DenseFeatures, gray_float, points_in_box
 from .gmm import Mixtures, density_grid, em_diagonal, largest_component_box, pack, \
     sample_observations
+from .patch_sources import patch_source
 
 __all__ = ["DMESA", "box_iou"]
 
@@ -80,7 +81,10 @@ class DMESA(AreaMatcher):
         "both_directions": True,  # SPEC 5: then image 1's areas not yet covered
         "iou_skip": 0.8,  # SPEC 5: skip a source area with IoU >= 0.8 to a matched one
         # coarse patch matching (SPEC 5.1; see coarse.CoarseMatcher for the reasons)
+        "patch_features": "xfeat",  # the descriptor map the patch matches come from:
+                                    # "xfeat" or "aliked" (see patch_sources)
         **CoarseMatcher.default_conf,
+        "temperature": None,  # None: the patch source's own (patch_sources.PATCH_SOURCES)
         "patch_size": 8.0,  # w_p = h_p, paper section "Matching distribution generation"
         "min_matches": 10,  # reference code: an area needs more than 10 patch matches
         "em_steps": 3,  # S_EM: 3 best in the paper's ablation (1 in its implementation details)
@@ -126,7 +130,8 @@ class DMESA(AreaMatcher):
             raise ConfigError("min_area_level must be None or a graph level "
                               f"(0..{len(AreaGraph.default_conf['levels']) - 1})",
                               field="min_area_level")
-        self.coarse = CoarseMatcher({k: c[k] for k in _COARSE_KEYS}, self.device, self.cache)
+        coarse = {k: c[k] for k in _COARSE_KEYS if c[k] is not None}  # None: the source's own
+        self.coarse = patch_source(c["patch_features"])(coarse, self.device, self.cache)
 
     def prepare(self, image: np.ndarray) -> None:
         """The image's dense descriptor map, into the cache."""
