@@ -30,6 +30,16 @@ def positive_int(text: str) -> int:
     return value
 
 
+def json_object(text: str) -> dict:
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise argparse.ArgumentTypeError(f"must be a JSON object: {exc.msg}") from None
+    if not isinstance(value, dict):
+        raise argparse.ArgumentTypeError("must be a JSON object, e.g. '{\"key\": 1}'")
+    return value
+
+
 def write_json_atomic(path: str | Path, document) -> None:
     """Write strict JSON (no NaN/Infinity) through a temporary file and a rename."""
     path = Path(path)
@@ -58,9 +68,12 @@ def cmd_eval(args) -> int:
             raise ConfigError(f"--json {out} is a folder; give a file path", field="json")
     matcher = get_matcher(args.matcher, _matcher_conf(args), device=args.device)
     pipeline = _pipeline(args) if args.area != "none" else None
+    if pipeline is not None:  # bad area settings refused before any work
+        pipeline.area_matcher(args.area, args.area_conf)
     results = [evaluate_set(s, matcher, size=args.size, area=args.area,
                             progress=not args.no_progress, pipeline=pipeline,
-                            estimator=args.estimator, estimator_threshold=args.estimator_threshold)
+                            estimator=args.estimator, estimator_threshold=args.estimator_threshold,
+                            area_conf=args.area_conf)
                for s in sets]
     md = args.markdown
     for r in results:
@@ -130,6 +143,8 @@ def register(commands, bench) -> None:
                    help="longer image side in pixels for the point matcher (default 640)")
     p.add_argument("--max-keypoints", type=positive_int, default=None,
                    help="override the matcher's keypoint budget")
+    p.add_argument("--area-conf", type=json_object, default=None, metavar="JSON",
+                   help='the area matcher\'s settings, e.g. \'{"patch_features": "aliked"}\'')
     p.add_argument("--device", default="auto", help="auto (GPU when present), cpu or cuda[:N]")
     _estimator_args(p)
     p.add_argument("--json", metavar="OUT", help="write the result document here (strict JSON)")

@@ -69,7 +69,8 @@ def json_safe(value):
 
 def evaluate_set(evalset: EvalSet, matcher: PointMatcher, size: int = 640, area: str = "none",
                  progress: bool = True, pipeline=None, estimator: str = "opencv",
-                 estimator_threshold: float | None = None) -> dict:
+                 estimator_threshold: float | None = None, area_conf: dict | None = None
+                 ) -> dict:
     """Evaluate ``matcher`` (alone, or inside ``area`` pairs) on every pair of ``evalset``.
 
     ``pipeline``: the :class:`a2pm.pipeline.Pipeline` to run area methods with (its
@@ -78,7 +79,8 @@ def evaluate_set(evalset: EvalSet, matcher: PointMatcher, size: int = 640, area:
     computed (or fetched from the cache) before the clock starts, with the area
     matcher's per-image products (:meth:`a2pm.pipeline.Pipeline.prepare`).
     ``estimator`` / ``estimator_threshold``: the robust estimator of the judged model
-    (:mod:`a2pm.geometry`), the same for plain and A2PM matches.
+    (:mod:`a2pm.geometry`), the same for plain and A2PM matches.  ``area_conf``: the area
+    matcher's overrides (recorded in the result when given).
     """
     check_eval_args(area, size, estimator, estimator_threshold)
     from ..pipeline import Pipeline, match_whole  # the pipeline imports every model
@@ -90,7 +92,7 @@ def evaluate_set(evalset: EvalSet, matcher: PointMatcher, size: int = 640, area:
         if area == "none":
             return match_whole(matcher, image0, image1, size)
         return pipeline.match(image0, image1, area=area, matcher=matcher.name, size=size,
-                              matcher_conf=dict(matcher.conf))
+                              matcher_conf=dict(matcher.conf), area_conf=area_conf)
 
     rows = []
     warmed = False
@@ -102,8 +104,8 @@ def evaluate_set(evalset: EvalSet, matcher: PointMatcher, size: int = 640, area:
             run(image0, image1)
             warmed = True
         if area != "none":  # per-image products (segmentation, descriptor maps) are cached
-            pipeline.prepare(image0, area)  # before the clock starts, as for a service that
-            pipeline.prepare(image1, area)  # saw the images before: they cost once per image
+            pipeline.prepare(image0, area, area_conf)  # before the clock starts, as for a
+            pipeline.prepare(image1, area, area_conf)  # service that saw the images before
         t0 = time.perf_counter()
         result = run(image0, image1)
         seconds = time.perf_counter() - t0
@@ -124,6 +126,7 @@ def evaluate_set(evalset: EvalSet, matcher: PointMatcher, size: int = 640, area:
         "kind": evalset.kind,
         "matcher": matcher.name,
         "area": area,
+        **({"area_conf": dict(area_conf)} if area_conf else {}),
         "size": size,
         "estimator": estimator,
         "estimator_threshold": estimator_threshold,

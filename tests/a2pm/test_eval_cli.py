@@ -250,3 +250,14 @@ def test_eval_with_the_poselib_estimator_end_to_end(data_dir, tmp_path):
                 ["--estimator-threshold", "abc"]):
         r = run_cli("eval", "--data", str(s), "--matcher", "xfeat", *bad)
         assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1, r.stderr
+
+
+def test_area_conf_is_a_json_object_of_the_area_matchers_settings(data_dir, tmp_path, capsys):
+    good = subset(data_dir, "rgbd", ["rgbd_1_2"], tmp_path / "good")
+    base = ("--data", good, "--matcher", "xfeat", "--area", "dmesa")
+    assert "JSON" in bad_run(tmp_path, capsys, *base, "--area-conf", "{patch_features: aliked}")
+    assert "JSON object" in bad_run(tmp_path, capsys, *base, "--area-conf", '["aliked"]')
+    msg = bad_run(tmp_path, capsys, *base, "--area-conf", '{"patch_features": "sift"}')
+    assert "patch_features" in msg and "aliked" in msg
+    assert "patch_featurez" in bad_run(tmp_path, capsys, *base, "--area-conf",
+                                       '{"patch_featurez": "aliked"}')
