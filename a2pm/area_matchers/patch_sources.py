@@ -7,7 +7,12 @@ DMESA's ``patch_features`` names one (issue 28, part 3):
   ``aliked_lightglue`` matcher runs, from the same loaded model) on a dense grid:
   ALIKED's full-resolution feature map, then its deformable descriptor head (SDDH)
   at the centre of every 8x8 patch, instead of at detected keypoints.  The same
-  frames, patches, dual softmax and cache layout as XFeat's (its own cache names).
+  frames, patches, dual softmax and cache layout as XFeat's (its own cache names);
+- ``"aliked_lightglue"``: those ALIKED patches for the area -> image matches, and for
+  the image <-> image matches (the cycle's evidence) ALIKED + LightGlue's matches of the
+  whole images at ``image_size`` (the ``aliked_lightglue`` point matcher with its
+  defaults and this matcher's cache: with a cache, the features the pipeline's
+  ``aliked_lightglue`` at the same size keeps for the image are found there).
 
 Both take the images gray (the channel mean, repeated to three channels for ALIKED):
 crops and maps are cut from the one gray image, as for XFeat.
@@ -15,18 +20,22 @@ crops and maps are cut from the one gray image, as for XFeat.
 
 from __future__ import annotations
 
+import functools
 import importlib.metadata
+from dataclasses import dataclass
 from types import MappingProxyType
 
 import numpy as np
 import torch
 
 from ..errors import ConfigError
+from ..image_io import check_image, resize_longer
 from ..point_matchers import _models
 from ..point_matchers.lightglue import AlikedLightGlueMatcher
-from .coarse import PATCH, CoarseMatcher
+from ..point_matchers.base import Matches
+from .coarse import PATCH, CoarseMatcher, DenseFeatures
 
-__all__ = ["PATCH_SOURCES", "AlikedPatches", "patch_source"]
+__all__ = ["PATCH_SOURCES", "AlikedPatches", "AlikedLightGluePatches", "patch_source"]
 
 _ALIKED_VERSION = "aliked_dense-1"
 
@@ -80,8 +89,42 @@ class AlikedPatches(CoarseMatcher):
         return torch.cat(out) if out else torch.zeros(0, 0, 128, device=self.device)
 
 
+@dataclass(frozen=True)
+class WithKeypoints(DenseFeatures):
+    """:class:`~.coarse.DenseFeatures` with the image's sparse ALIKED features (the point
+    matcher's, of the image resized to ``image_size``; ``sparse_scale``: original -> that
+    frame, per axis)."""
+
+    sparse: dict | None = None
+    sparse_scale: tuple = (1.0, 1.0)
+
+
+class AlikedLightGluePatches(AlikedPatches):
+    """ALIKED patches area -> image; ALIKED + LightGlue's whole-image matches image <-> image."""
+
+    @functools.cached_property
+    def _lightglue(self) -> AlikedLightGlueMatcher:
+        return AlikedLightGlueMatcher(device=self.device, cache=self.cache)
+
+    def image_features(self, image: np.ndarray, gray: np.ndarray | None = None) -> WithKeypoints:
+        dense = super().image_features(image, gray)
+        small, scale = resize_longer(check_image(image), self.conf["image_size"])
+        return WithKeypoints(dense.descriptors, dense.image_size, dense.working_size,
+                             self._lightglue.features(small), tuple(float(s) for s in scale))
+
+    def match_images(self, feats0: WithKeypoints, feats1: WithKeypoints) -> Matches:
+        """LightGlue's matches of the two images (its scores as the confidences), in
+        original pixels."""
+        with torch.inference_mode():
+            m = self._lightglue.match_features(feats0.sparse, feats1.sparse)
+        s0, s1 = np.asarray(feats0.sparse_scale), np.asarray(feats1.sparse_scale)
+        return m.transformed(scale0=1 / s0, offset0=0.5 / s0 - 0.5,
+                             scale1=1 / s1, offset1=0.5 / s1 - 0.5)
+
+
 #: ``patch_features`` -> the coarse matcher that computes them
-PATCH_SOURCES = {"xfeat": CoarseMatcher, "aliked": AlikedPatches}
+PATCH_SOURCES = {"xfeat": CoarseMatcher, "aliked": AlikedPatches,
+                 "aliked_lightglue": AlikedLightGluePatches}
 
 
 def patch_source(name) -> type[CoarseMatcher]:

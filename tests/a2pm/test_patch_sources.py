@@ -31,6 +31,12 @@ def aliked_dmesa():
     return DMESA({"patch_features": "aliked"}, device="cpu")
 
 
+#: the share of DMESA's proposals on rgbd_1_2's grid of areas that the eval's ground truth
+#: judges right, per source, at least: aliked 11 of 15, aliked_lightglue 13 of 15 (XFeat's
+#: patches: 20 of 29, 0.69)
+RIGHT = {"aliked": 0.7, "aliked_lightglue": 0.8}
+
+
 def grid_graph(size=(640, 480), side=200, step=(110, 140)):
     w, h = size
     boxes = [(x, y, x + side, y + side) for x in range(0, w - side + 1, step[0])
@@ -48,17 +54,19 @@ def test_aliked_dense_map_is_one_unit_descriptor_per_patch(aliked_dmesa, pair):
     np.testing.assert_allclose(norms, 1.0, atol=2e-3)
 
 
-def test_aliked_patch_matches_give_areas_right_by_the_ground_truth(aliked_dmesa, pair):
+@pytest.mark.parametrize("source", sorted(RIGHT))
+def test_aliked_patch_matches_give_areas_right_by_the_ground_truth(source, aliked_dmesa, pair):
     """Every proposal on a pair with depth and pose is judged as the eval judges it
     (a2pm.eval.area_truth: most of each box lands in the other by depth and pose)."""
     im0, im1, truth = pair
     graph = grid_graph()
-    out = aliked_dmesa.match_areas(im0, im1, graph, graph)
+    dmesa = aliked_dmesa if source == "aliked" else DMESA({"patch_features": source}, "cpu")
+    out = dmesa.match_areas(im0, im1, graph, graph)
     assert {m.direction for m in out} == {"0to1", "1to0"}
     verdicts = [truth.is_right(m.box0, m.box1) for m in out]
     judged = [v for v in verdicts if v is not None]
     assert len(judged) >= 10
-    assert sum(judged) / len(judged) >= 0.7  # 11 of 15 (XFeat's patches: 20 of 29)
+    assert sum(judged) / len(judged) >= RIGHT[source]
     for m in out:
         assert 0 <= m.score <= 1
         assert all(0 <= v <= lim for v, lim in zip(m.box0 + m.box1, (640, 480) * 4))
@@ -78,7 +86,7 @@ def test_unknown_patch_features_is_a_config_error_naming_the_field(value):
     with pytest.raises(ConfigError) as err:
         get_area_matcher("dmesa", {"patch_features": value}, device="cpu")
     assert err.value.field == "patch_features"
-    assert "xfeat" in err.value.message and "aliked" in err.value.message
+    assert all(name in err.value.message for name in ("xfeat", "aliked", "aliked_lightglue"))
     with pytest.raises(ConfigError):
         patch_source(value)
 
