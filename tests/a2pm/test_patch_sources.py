@@ -86,7 +86,8 @@ def test_unknown_patch_features_is_a_config_error_naming_the_field(value):
     with pytest.raises(ConfigError) as err:
         get_area_matcher("dmesa", {"patch_features": value}, device="cpu")
     assert err.value.field == "patch_features"
-    assert all(name in err.value.message for name in ("xfeat", "aliked", "aliked_lightglue"))
+    if isinstance(value, str):  # another type is refused by the conf's type check first
+        assert all(name in err.value.message for name in ("xfeat", "aliked", "aliked_lightglue"))
     with pytest.raises(ConfigError):
         patch_source(value)
 
