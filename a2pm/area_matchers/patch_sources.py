@@ -14,6 +14,22 @@ DMESA's ``patch_features`` names one (issue 28, part 3):
   defaults and this matcher's cache: with a cache, the features the pipeline's
   ``aliked_lightglue`` at the same size keeps for the image are found there).
 
+Measured (issue 28; raw proposal precision: the share of DMESA's proposals the eval's
+ground truth judges right; indoor's aliked_lightglue by DMESA alone, the rest by ``a2pm eval``):
+
+=================  ===========  ===========  =========================================
+patch_features     indoor raw   rgbd raw     DMESA + xfeat_lighterglue AUC@10
+=================  ===========  ===========  =========================================
+xfeat (default)    0.536        0.672        indoor 64.51, rgbd 84.20 (plain 65.05, 78.15)
+aliked             0.883        0.793        indoor 59.97, rgbd 84.27
+aliked_lightglue   0.916        0.818        rgbd 83.10 (indoor not measured)
+=================  ===========  ===========  =========================================
+
+ALIKED's patches make fewer, surer proposals (indoor 4.2 against 6.6 a pair after the
+screen, 30 % of pairs fall back to the whole images against 17.5 %) that cover less of
+the images (ACR 8.1 against 13.5 %): indoor AUC@10 drops below plain's, so the default
+stays XFeat's.  The runs: docs/runs/*__dmesa__640__patch-*.json.
+
 Both take the images gray (the channel mean, repeated to three channels for ALIKED):
 crops and maps are cut from the one gray image, as for XFeat.
 """
