@@ -17,13 +17,14 @@ DMESA's ``patch_features`` names one (issue 28, part 3):
 Measured (issue 28; raw proposal precision: the share of DMESA's proposals the eval's
 ground truth judges right; indoor's aliked_lightglue by DMESA alone, the rest by ``a2pm eval``):
 
-=================  ===========  ===========  =========================================
-patch_features     indoor raw   rgbd raw     DMESA + xfeat_lighterglue AUC@10
-=================  ===========  ===========  =========================================
-xfeat (default)    0.536        0.672        indoor 64.51, rgbd 84.20 (plain 65.05, 78.15)
-aliked             0.883        0.793        indoor 59.97, rgbd 84.27
-aliked_lightglue   0.916        0.818        rgbd 83.10 (indoor not measured)
-=================  ===========  ===========  =========================================
+=================  ==========  ========  ===================================  ==================
+patch_features     indoor raw  rgbd raw  DMESA + xfeat_lighterglue AUC@10     + aliked_lightglue
+=================  ==========  ========  ===================================  ==================
+xfeat (default)    0.536       0.672     indoor 64.51, rgbd 84.20             rgbd 88.67
+aliked             0.883       0.793     indoor 59.97, rgbd 84.27             rgbd 88.80
+aliked_lightglue   0.916       0.818     rgbd 83.10 (indoor not measured)     rgbd 90.12
+plain (area none)  -           -         indoor 65.05, rgbd 78.15             rgbd 88.05
+=================  ==========  ========  ===================================  ==================
 
 ALIKED's patches make fewer, surer proposals (indoor 4.2 against 6.6 a pair after the
 screen, 30 % of pairs fall back to the whole images against 17.5 %) that cover less of
