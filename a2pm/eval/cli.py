@@ -9,7 +9,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-from ..auto_area import parse_auto_conf
+from ..auto_area import make_auto_conf, parse_auto_conf
 from ..errors import ConfigError
 from ..geometry import ESTIMATORS
 from ..point_matchers import available_matchers, get_matcher
@@ -28,6 +28,16 @@ def positive_int(text: str) -> int:
         raise argparse.ArgumentTypeError(f"must be a positive whole number, got {text!r}") from None
     if value <= 0:
         raise argparse.ArgumentTypeError(f"must be a positive whole number, got {value}")
+    return value
+
+
+def json_object(text: str) -> dict:
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise argparse.ArgumentTypeError(f"must be a JSON object: {exc.msg}") from None
+    if not isinstance(value, dict):
+        raise argparse.ArgumentTypeError("must be a JSON object, e.g. '{\"key\": 1}'")
     return value
 
 
@@ -62,10 +72,13 @@ def cmd_eval(args) -> int:
             raise ConfigError(f"--json {out} is a folder; give a file path", field="json")
     matcher = get_matcher(args.matcher, _matcher_conf(args), device=args.device)
     pipeline = _pipeline(args) if args.area != "none" else None
+    if pipeline is not None:  # bad area settings refused before any work
+        area = make_auto_conf(auto_conf)["area"] if args.area == "auto" else args.area
+        pipeline.area_matcher(area, args.area_conf)
     results = [evaluate_set(s, matcher, size=args.size, area=args.area,
                             progress=not args.no_progress, pipeline=pipeline,
                             estimator=args.estimator, estimator_threshold=args.estimator_threshold,
-                            auto_conf=auto_conf)
+                            auto_conf=auto_conf, area_conf=args.area_conf)
                for s in sets]
     md = args.markdown
     for r in results:
@@ -138,6 +151,8 @@ def register(commands, bench) -> None:
                    help="longer image side in pixels for the point matcher (default 640)")
     p.add_argument("--max-keypoints", type=positive_int, default=None,
                    help="override the matcher's keypoint budget")
+    p.add_argument("--area-conf", type=json_object, default=None, metavar="JSON",
+                   help='the area matcher\'s settings, e.g. \'{"patch_features": "aliked"}\'')
     p.add_argument("--device", default="auto", help="auto (GPU when present), cpu or cuda[:N]")
     _estimator_args(p)
     p.add_argument("--json", metavar="OUT", help="write the result document here (strict JSON)")

@@ -69,7 +69,8 @@ def json_safe(value):
 
 def evaluate_set(evalset: EvalSet, matcher: PointMatcher, size: int = 640, area: str = "none",
                  progress: bool = True, pipeline=None, estimator: str = "opencv",
-                 estimator_threshold: float | None = None, auto_conf=None) -> dict:
+                 estimator_threshold: float | None = None, auto_conf=None,
+                 area_conf: dict | None = None) -> dict:
     """Evaluate ``matcher`` (alone, or inside ``area`` pairs) on every pair of ``evalset``.
 
     ``pipeline``: the :class:`a2pm.pipeline.Pipeline` to run area methods with (its
@@ -84,6 +85,7 @@ def evaluate_set(evalset: EvalSet, matcher: PointMatcher, size: int = 640, area:
     runs the areas, within that pair's seconds; later pairs find it cached), and each row
     says what ran (``area_used``) and why (``auto_reason``).  Plain rows carry the same
     figures of the whole-image match (``evidence``), the rule's input.
+    ``area_conf``: the area matcher's overrides (recorded in the result when given).
     """
     check_eval_args(area, size, estimator, estimator_threshold)
     from ..auto_area import evidence, make_auto_conf
@@ -98,7 +100,7 @@ def evaluate_set(evalset: EvalSet, matcher: PointMatcher, size: int = 640, area:
         if area == "none":
             return match_whole(matcher, image0, image1, size)
         return pipeline.match(image0, image1, area=area, matcher=matcher.name, size=size,
-                              matcher_conf=dict(matcher.conf),
+                              matcher_conf=dict(matcher.conf), area_conf=area_conf,
                               **({"auto_conf": auto_conf} if area == "auto" else {}))
 
     rows = []
@@ -111,8 +113,8 @@ def evaluate_set(evalset: EvalSet, matcher: PointMatcher, size: int = 640, area:
             run(image0, image1)
             warmed = True
         if area not in ("none", "auto"):  # per-image products (segmentation, descriptor maps)
-            pipeline.prepare(image0, area)  # are cached before the clock starts, as for a service
-            pipeline.prepare(image1, area)  # that saw the images before: once per image
+            pipeline.prepare(image0, area, area_conf)  # are cached before the clock starts, as
+            pipeline.prepare(image1, area, area_conf)  # for a service that saw the images before
         t0 = time.perf_counter()
         result = run(image0, image1)
         seconds = time.perf_counter() - t0
@@ -137,6 +139,7 @@ def evaluate_set(evalset: EvalSet, matcher: PointMatcher, size: int = 640, area:
         "kind": evalset.kind,
         "matcher": matcher.name,
         "area": area,
+        **({"area_conf": dict(area_conf)} if area_conf else {}),
         "size": size,
         "estimator": estimator,
         "estimator_threshold": estimator_threshold,
