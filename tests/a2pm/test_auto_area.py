@@ -65,7 +65,12 @@ def test_a_weak_pair_runs_dmesa_on_the_same_whole_image_match(tmp_path, weak):
     pipeline = Pipeline(cache=Cache(tmp_path))
     result = pipeline.match(a, b, area="auto", matcher=MATCHER, K0=row["K0"], K1=row["K1"])
     assert result.area_used == "dmesa"
-    assert "n_inliers" in result.auto_reason["weak"]
+    reason = result.auto_reason
+    keys = {"n_inliers": "min_inliers", "inlier_ratio": "min_inlier_ratio",
+            "coverage": "min_coverage"}
+    assert reason["weak"], reason  # a figure below its threshold made the rule run the areas
+    for name in reason["weak"]:
+        assert reason["figures"][name] < reason["thresholds"][keys[name]]
     assert result.cache_hits == {"segmentation0": False, "segmentation1": False}
     assert len(_segmenters(pipeline)) == 1 and result.n_area_pairs > 0
     assert {"segmentation", "area_matching", "fusion"} <= set(result.timings)
