@@ -226,6 +226,8 @@ async def match(request: Request,
                    "window1": r.get("window1") and list(map(float, r["window1"]))}
                   for r in out["areas"]],
         "n_area_pairs": out["n_area_pairs"], "fallback_used": out["fallback_used"],
+        "screened_out": [{**p, "box0": _finite(p["box0"]), "box1": _finite(p["box1"]),
+                          "score": _finite(p["score"])} for p in out.get("screened_out", ())],
         "area_used": out.get("area_used", kwargs["area"]), "auto_reason": out.get("auto_reason"),
         "pose": {"model": pose["model"],
                  "R": None if pose["R"] is None else pose["R"].tolist(),

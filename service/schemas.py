@@ -209,12 +209,23 @@ class JobOut(BaseModel):
     cache_hits: dict[str, bool] = Field(description="which products it found cached")
 
 
+class ScreenedOut(BaseModel):
+    box0: list[float] = Field(description="[x0, y0, x1, y1] in image 0")
+    box1: list[float] = Field(description="[x0, y0, x1, y1] in image 1")
+    score: float | None = Field(None, description="the area matcher's score of the pair")
+    direction: str = Field(description="which image's area was matched into the other")
+
+
 class MatchResponse(BaseModel):
     image0: ImageMeta
     image1: ImageMeta
     matches: MatchesOut
     areas: list[AreaOut] = Field(description="area pairs that were point-matched; empty for area 'none'")
     n_area_pairs: int = Field(description="area pairs the area method found")
+    screened_out: list[ScreenedOut] = Field(
+        [], description="the area pairs the fusion's support screen dropped before point "
+        "matching (not enough whole-image matches support them); the others of n_area_pairs "
+        "are in areas, or were not point-matched (max_areas)")
     fallback_used: bool = Field(description="no area pair was kept: the whole-image matches are returned")
     area_used: str = Field("none", description="the area method that ran: none, dmesa or mesa "
                                                "(with area 'auto': the rule's choice)")

@@ -79,6 +79,9 @@ def _run_match(pipeline, payload: dict) -> dict:
     return {"points0": m.points0, "points1": m.points1, "confidence": m.confidence,
             "areas": [a.to_dict() for a in r.areas], "pose": pose,
             "fallback_used": bool(r.fallback_used), "n_area_pairs": int(r.n_area_pairs),
+            "screened_out": [{"box0": [float(v) for v in p.box0], "box1": [float(v) for v in p.box1],
+                              "score": float(p.score), "direction": p.direction}
+                             for p in r.screened_out],
             "area_used": r.area_used, "auto_reason": r.auto_reason,
             "timings": {**r.timings, "pipeline": seconds}, "cache_hits": dict(r.cache_hits),
             "settings": dict(r.settings), "versions": _versions(pipeline)}

@@ -18,11 +18,11 @@ from ._errors import (A2PMClientError, APIError, Conflict, DeadlineExceeded, Inv
                       ServerError, TransportError, Unauthorized, UnsupportedMedia, WorkerDied)
 from ._images import png_bytes
 from ._maps import InvalidMap, pack_map
-from ._types import Area, ImageRef, LocalizeResult, MapInfo, MatchResult, Pose
+from ._types import Area, ImageRef, LocalizeResult, MapInfo, MatchResult, Pose, ScreenedOut
 
 __version__ = "0.1.0"
 
-__all__ = ["Client", "AsyncClient", "BaseClient", "DEFAULT_TIMEOUT", "MatchResult", "Pose", "Area",
+__all__ = ["Client", "AsyncClient", "BaseClient", "DEFAULT_TIMEOUT", "MatchResult", "Pose", "Area", "ScreenedOut",
            "ImageRef", "png_bytes", "MapInfo", "LocalizeResult", "pack_map", "InvalidMap",
            "InvalidArchive", "Conflict", "A2PMClientError", "TransportError", "APIError", "InvalidInput",
            "InvalidOption", "Unauthorized", "NotFound", "PayloadTooLarge", "UnsupportedMedia",

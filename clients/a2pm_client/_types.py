@@ -46,6 +46,16 @@ class Area:
 
 
 @dataclass(frozen=True)
+class ScreenedOut:
+    """An area pair the fusion's support screen dropped before point matching."""
+
+    box0: np.ndarray
+    box1: np.ndarray
+    score: Optional[float]
+    direction: str
+
+
+@dataclass(frozen=True)
 class Pose:
     """``model`` "essential": ``R`` (3x3), ``t`` (3, unit), X1 = R X0 + t; "fundamental": ``F``.
     ``inliers``: boolean mask over the matches (None when no model was found)."""
@@ -84,6 +94,7 @@ class MatchResult:
     raw: dict = field(default_factory=dict, repr=False)
     area_used: str = "none"
     auto_reason: Optional[dict] = None
+    screened_out: tuple = ()
 
     def __len__(self) -> int:
         return len(self.points0)
@@ -107,7 +118,11 @@ class MatchResult:
                    areas, pose, ImageRef.from_json(d["image0"]), ImageRef.from_json(d["image1"]),
                    bool(d.get("fallback_used")), int(d.get("n_area_pairs", 0)), dict(d.get("timings", {})),
                    dict(d.get("cache_hits", {})), dict(d.get("settings", {})), dict(d.get("versions", {})), d,
-                   area_used=d.get("area_used", "none"), auto_reason=d.get("auto_reason"))
+                   area_used=d.get("area_used", "none"), auto_reason=d.get("auto_reason"),
+                   screened_out=tuple(ScreenedOut(np.asarray(s["box0"], float),
+                                                  np.asarray(s["box1"], float), s.get("score"),
+                                                  s["direction"])
+                                      for s in d.get("screened_out", ())))
 
 
 @dataclass(frozen=True)

@@ -43,6 +43,10 @@ def test_dmesa_round_trip_pose_against_ground_truth(server, row, data_dir):
         r = c.match(root / row["image0"], root / row["image1"], K0=row["K0"], K1=row["K1"])
         assert r.settings["area"] == "dmesa" and r.settings["matcher"] == "xfeat"
         assert len(r) > 200 and r.areas and r.n_area_pairs >= len(r.areas)
+        # every proposal is point-matched, screened out or left over (max_areas), never two
+        assert len(r.areas) + len(r.screened_out) <= r.n_area_pairs
+        for s in r.screened_out:
+            assert s.direction in ("0to1", "1to0") and (s.box0[:2] < s.box0[2:]).all()
         w, h = r.image0.width, r.image0.height
         assert (r.points0 >= -1.0).all() and (r.points0[:, 0] <= w).all() and (r.points0[:, 1] <= h).all()
         for a in r.areas:
