@@ -60,7 +60,8 @@ def cmd_eval(args) -> int:
     pipeline = _pipeline(args) if args.area != "none" else None
     results = [evaluate_set(s, matcher, size=args.size, area=args.area,
                             progress=not args.no_progress, pipeline=pipeline,
-                            estimator=args.estimator, estimator_threshold=args.estimator_threshold)
+                            estimator=args.estimator, estimator_threshold=args.estimator_threshold,
+                            segmenter_conf=_segmenter_conf(args))
                for s in sets]
     md = args.markdown
     for r in results:
@@ -71,6 +72,23 @@ def cmd_eval(args) -> int:
     if args.json:
         write_json_atomic(args.json, results[0] if len(results) == 1 else results)
     return 0
+
+
+def _segmenter_conf(args) -> dict | None:
+    """--segmenter-conf's JSON object with --segmenter-preset's name in it (None: neither)."""
+    conf = {}
+    if args.segmenter_conf:
+        try:
+            conf = json.loads(args.segmenter_conf)
+        except ValueError as exc:
+            raise ConfigError(f"--segmenter-conf is not JSON ({exc})", field="segmenter_conf") \
+                from None
+        if not isinstance(conf, dict):
+            raise ConfigError("--segmenter-conf must be a JSON object of settings, e.g. "
+                              '\'{"points_per_side": 12}\'', field="segmenter_conf")
+    if args.segmenter_preset:
+        conf["preset"] = args.segmenter_preset
+    return conf or None
 
 
 def _pipeline(args):
@@ -132,6 +150,7 @@ def register(commands, bench) -> None:
                    help="override the matcher's keypoint budget")
     p.add_argument("--device", default="auto", help="auto (GPU when present), cpu or cuda[:N]")
     _estimator_args(p)
+    _segmenter_args(p)
     p.add_argument("--json", metavar="OUT", help="write the result document here (strict JSON)")
     p.add_argument("--markdown", action="store_true", help="print Markdown tables")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -173,6 +192,15 @@ def positive_float(text: str) -> float:
     if not 0 < value < float("inf"):
         raise argparse.ArgumentTypeError(f"must be a positive number, got {value}")
     return value
+
+
+def _segmenter_args(p) -> None:
+    p.add_argument("--segmenter-preset", metavar="NAME",
+                   help="area methods: the segmenter's preset (mobilesam: fast, balanced, quality; "
+                        "default: fast on the CPU, quality on a GPU)")
+    p.add_argument("--segmenter-conf", metavar="JSON",
+                   help="area methods: segmenter settings over the preset, a JSON object, e.g. "
+                        '\'{"points_per_side": 12}\'')
 
 
 def _cache_args(p) -> None:

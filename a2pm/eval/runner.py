@@ -69,7 +69,8 @@ def json_safe(value):
 
 def evaluate_set(evalset: EvalSet, matcher: PointMatcher, size: int = 640, area: str = "none",
                  progress: bool = True, pipeline=None, estimator: str = "opencv",
-                 estimator_threshold: float | None = None) -> dict:
+                 estimator_threshold: float | None = None,
+                 segmenter_conf: dict | None = None) -> dict:
     """Evaluate ``matcher`` (alone, or inside ``area`` pairs) on every pair of ``evalset``.
 
     ``pipeline``: the :class:`a2pm.pipeline.Pipeline` to run area methods with (its
@@ -79,18 +80,24 @@ def evaluate_set(evalset: EvalSet, matcher: PointMatcher, size: int = 640, area:
     matcher's per-image products (:meth:`a2pm.pipeline.Pipeline.prepare`).
     ``estimator`` / ``estimator_threshold``: the robust estimator of the judged model
     (:mod:`a2pm.geometry`), the same for plain and A2PM matches.
+    ``segmenter_conf``: the segmenter's settings for area methods (a preset and/or
+    overrides, :mod:`a2pm.segmentation`); None: its defaults.
     """
     check_eval_args(area, size, estimator, estimator_threshold)
     from ..pipeline import Pipeline, match_whole  # the pipeline imports every model
+    from ..segmentation import get_segmenter
 
     if area != "none" and pipeline is None:
         pipeline = Pipeline(device=matcher.device)
+    segmenter = None  # built here too: its settings checked before any work, then recorded
+    if area != "none":
+        segmenter = get_segmenter(pipeline.conf["segmenter"], segmenter_conf, pipeline.device)
 
     def run(image0, image1):
         if area == "none":
             return match_whole(matcher, image0, image1, size)
         return pipeline.match(image0, image1, area=area, matcher=matcher.name, size=size,
-                              matcher_conf=dict(matcher.conf))
+                              matcher_conf=dict(matcher.conf), segmenter_conf=segmenter_conf)
 
     rows = []
     warmed = False
@@ -102,8 +109,10 @@ def evaluate_set(evalset: EvalSet, matcher: PointMatcher, size: int = 640, area:
             run(image0, image1)
             warmed = True
         if area != "none":  # per-image products (segmentation, descriptor maps) are cached
-            pipeline.prepare(image0, area)  # before the clock starts, as for a service that
-            pipeline.prepare(image1, area)  # saw the images before: they cost once per image
+            # before the clock starts, as for a service that saw the images before: they
+            # cost once per image
+            for image in (image0, image1):
+                pipeline.prepare(image, area, segmenter_conf=segmenter_conf)
         t0 = time.perf_counter()
         result = run(image0, image1)
         seconds = time.perf_counter() - t0
@@ -127,6 +136,7 @@ def evaluate_set(evalset: EvalSet, matcher: PointMatcher, size: int = 640, area:
         "size": size,
         "estimator": estimator,
         "estimator_threshold": estimator_threshold,
+        **({"segmenter": segmenter.describe()} if segmenter is not None else {}),
         "n_pairs": len(rows),
         "seconds_per_pair": float(np.mean([r["seconds"] for r in rows])),
         "summary": summarize(evalset.kind, rows, evalset.has_depth),

@@ -147,6 +147,21 @@ def test_bad_input_one_line_exit_2_nothing_written(data_dir, tmp_path, capsys):
     assert "a.png" in msg and "decode" in msg
 
 
+def test_bad_segmenter_settings_are_refused_by_field_before_any_work(data_dir, tmp_path,
+                                                                      capsys):
+    good = subset(data_dir, "rgbd", ["rgbd_1_2"], tmp_path / "good")
+    args = ("--data", str(good), "--matcher", "xfeat", "--area", "dmesa", "--no-cache")
+    msg = bad_run(tmp_path, capsys, *args, "--segmenter-preset", "turbo")
+    assert "preset" in msg and "turbo" in msg and "fast" in msg and "quality" in msg
+    msg = bad_run(tmp_path, capsys, *args, "--segmenter-conf", "{points_per_side: 8}")
+    assert "--segmenter-conf" in msg and "JSON" in msg
+    assert "JSON object" in bad_run(tmp_path, capsys, *args, "--segmenter-conf", "[8]")
+    msg = bad_run(tmp_path, capsys, *args, "--segmenter-conf", '{"points_per_sid": 8}')
+    assert "points_per_sid" in msg and "points_per_side" in msg
+    msg = bad_run(tmp_path, capsys, *args, "--segmenter-conf", '{"points_per_side": 0}')
+    assert "points_per_side" in msg
+
+
 def test_find_sets_names_the_missing_image(data_dir, tmp_path):
     s = subset(data_dir, "kitti00", ["kitti00_0_1"], tmp_path / "s")
     row = json.loads((s / "pairs.jsonl").read_text())
