@@ -30,7 +30,7 @@ from ..segmentation.models import load_mobilesam
 from .segment_reference import ReferenceCache, stock_boxes
 
 __all__ = ["find_images", "run_segment_bench", "format_report", "reference_key", "frame_image",
-           "VARIANTS", "REFERENCE_GRID"]
+           "VARIANTS", "REFERENCE_GRID", "variant_conf"]
 
 logger = logging.getLogger(__name__)
 
@@ -38,9 +38,14 @@ REFERENCE_GRID = 16  # the issue's reference: the stock generator at a 16x16 gri
 RECALL_IOU = 0.7
 _EXTS = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp", ".ppm", ".pgm"}
 
-# Settings tried against the default (overrides of it), for the table.
+# Settings tried against the default (overrides of it; a row naming a preset runs that preset
+# as it is), for the table.  A row that resolves to the default's settings is left out.
 VARIANTS: Sequence[tuple[str, Mapping[str, Any]]] = (
+    ("preset balanced (before issue 27)", {"preset": "balanced"}),
+    ("grid 6x6", {"points_per_side": 6}),
+    ("grid 8x8", {"points_per_side": 8}),
     ("grid 12x12", {"points_per_side": 12}),
+    ("grid 16x16", {"points_per_side": 16}),
     ("grid 24x24", {"points_per_side": 24}),
     ("grid 32x32 (paper)", {"points_per_side": 32}),
     ("skip points covered by >= 1 mask", {"skip_covered": 1}),
@@ -54,7 +59,14 @@ VARIANTS: Sequence[tuple[str, Mapping[str, Any]]] = (
     ("encoder 640 padded to a square", {"pad_square": True}),
     ("stock geometry (1024 padded, stride 4)", {"encoder_side": 1024, "pad_square": True,
                                                 "mask_stride": 4}),
+    ("decoder on ONNX Runtime (runtime onnx)", {"runtime": "onnx"}),
+    ("encoder on torch (runtime torch)", {"runtime": "torch"}),
 )
+
+
+def variant_conf(default: Mapping[str, Any], overrides: Mapping[str, Any]) -> dict:
+    """The settings of a table row: a preset as it is, else the default's with ``overrides``."""
+    return dict(overrides) if "preset" in overrides else {**default, **overrides}
 
 
 def find_images(data: str | Path) -> list[Path]:
@@ -223,7 +235,9 @@ def run_segment_bench(data: str | Path, limit: int | None = None,
     if table:
         rows = [{"setting": f"default ({ours.conf['preset']})", **result}]
         for label, overrides in VARIANTS:
-            seg = MobileSamSegmenter({**ours.settings, **overrides}, dev)
+            seg = MobileSamSegmenter(variant_conf(ours.settings, overrides), dev)
+            if seg.settings == ours.settings:
+                continue
             row = {"setting": label, **_measure(seg, originals, references, size)}
             say(f"{label}: {row['seconds_per_image']:.2f} s/image, recall {row['box_recall']:.3f}")
             rows.append(row)
@@ -255,16 +269,18 @@ def format_report(report: Mapping[str, Any]) -> str:
     ]
     if report.get("table"):
         lines.append("")
-        lines.append(f"  {'setting (changes to the default)':40s} {'s/image':>8s} {'cpu s':>6s} "
-                     f"{'speedup':>8s} {'recall':>7s} {'>=80^2':>7s} {'boxes':>6s} "
-                     f"{'prompts':>8s}")
+        lines.append(f"  {'setting (changes to the default)':40s} {'s/image':>8s} "
+                     f"{'x dflt':>6s} {'cpu s':>6s} {'speedup':>8s} {'recall':>7s} {'>=80^2':>7s} "
+                     f"{'boxes':>6s} {'prompts':>8s}")
         stock_cpu = report["stock_cpu_seconds_per_image"]
+        base = report["table"][0]["seconds_per_image"]
         for row in report["table"]:
             lines.append(f"  {row['setting'][:40]:40s} {row['seconds_per_image']:8.2f} "
+                         f"{_ratio(row['seconds_per_image'], base):6.2f} "
                          f"{row['cpu_seconds_per_image']:6.2f} "
                          f"{_ratio(stock_cpu, row['cpu_seconds_per_image']):7.1f}x "
                          f"{row['box_recall']:7.3f} {row['box_recall_large']:7.3f} "
                          f"{row['boxes_per_image']:6.1f} {row['prompts_per_image']:8.0f}")
-        lines.append("  (speedup column: stock cpu time / cpu time; less sensitive than wall time "
-                     "to other load on the machine)")
+        lines.append("  (x dflt: wall time / the default's, both in this run; speedup: stock cpu time "
+                     "/ cpu time, less sensitive than wall time to other load on the machine)")
     return "\n".join(lines)

@@ -36,7 +36,7 @@ def register(commands, bench) -> None:
     a.add_argument("--json", metavar="OUT", help="write the boxes and the graph as JSON")
     a.add_argument("--segmenter", default="mobilesam", help="mobilesam (default), sam or sam2")
     a.add_argument("--checkpoint", help="weights file (required for sam and sam2)")
-    a.add_argument("--preset", help="a named set of settings (fast, quality)")
+    a.add_argument("--preset", help="a named set of settings (mobilesam: fast, balanced, quality)")
     a.add_argument("--set", dest="settings", action="append", type=_setting, default=[],
                    metavar="KEY=VALUE", help="a segmenter setting (repeatable)")
     a.add_argument("--cache", nargs="?", const="", metavar="DIR",

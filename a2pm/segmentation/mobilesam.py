@@ -2,8 +2,10 @@
 
 Its TinyViT encoder runs at any input size (:mod:`.encoder`), so on CPU the
 640x480 image is encoded as it is (no upscaling to 1024, no padding), about a
-third of the stock encoder's cost; on a GPU the "quality" preset runs the stock
-geometry and the paper's 32x32 grid.
+third of the stock encoder's cost.  Presets: "fast" (the CPU default: an 8x8 prompt
+grid, chosen by DMESA's pose accuracy, issue 27), "balanced" (the same with 16x16, the CPU
+default before) and "quality" (the GPU default: the stock geometry and the paper's 32x32
+grid).
 """
 
 from __future__ import annotations
@@ -19,9 +21,26 @@ from .models import file_digest, load_mobilesam, mobilesam_checkpoint
 from .generator import AreaGenerator
 from .point_grid import GRID_CONF, PointGridSegmenter
 
-__all__ = ["MobileSamSegmenter", "RUNTIMES"]
+__all__ = ["MobileSamSegmenter", "RUNTIMES", "BALANCED", "FAST_CHANGE"]
 
 RUNTIMES = ("torch", "onnx", "onnx_encoder")
+
+
+# The CPU settings chosen from the table of `a2pm bench segment` (the CPU default before
+# issue 27): the 640x480 image encoded as it is (1/3 of the stock encoder), masks at 8 px,
+# SAM's thresholds relaxed to the coarser masks (stability .95 keeps 54% of the stock boxes
+# here, .86 keeps 88%), a 16x16 grid.
+BALANCED: Mapping[str, Any] = {
+    "encoder_side": 640, "pad_square": False, "mask_stride": 8,
+    "points_per_side": 16, "points_per_batch": 16,
+    "pred_iou_thresh": 0.8, "stability_thresh": 0.86,
+    # bench (issue 13, a2pm.allocator's settings on, 8 dev images, the same boxes): the
+    # encoder 0.28 s by ONNX Runtime against 0.34 s by torch (2 threads; 0.42 / 0.50 on 1),
+    # the decoder 1.71 s by torch against 2.29 s by ONNX Runtime (2.57 / 3.09 on 1)
+    "runtime": "onnx_encoder",
+}
+# What the CPU default "fast" changes of BALANCED (issue 27).
+FAST_CHANGE: Mapping[str, Any] = {"points_per_side": 8}
 
 
 class MobileSamSegmenter(PointGridSegmenter):
@@ -35,17 +54,12 @@ class MobileSamSegmenter(PointGridSegmenter):
         "runtime": "torch",
     }
     presets: ClassVar[Mapping[str, Mapping[str, Any]]] = {
-        # CPU, chosen from the table of `a2pm bench segment`: the 640x480 image encoded as it
-        # is (1/3 of the stock encoder), masks at 8 px, SAM's thresholds relaxed to the
-        # coarser masks (stability .95 keeps 54% of the stock boxes here, .86 keeps 88%)
-        "fast": {"encoder_side": 640, "pad_square": False, "mask_stride": 8,
-                 "points_per_side": 16, "points_per_batch": 16,
-                 "pred_iou_thresh": 0.8, "stability_thresh": 0.86,
-                 # bench (issue 13, a2pm.allocator's settings on, 8 dev images, the same
-                 # boxes): the encoder 0.28 s by ONNX Runtime against 0.34 s by torch (2
-                 # threads; 0.42 / 0.50 on 1), the decoder 1.71 s by torch against 2.29 s by
-                 # ONNX Runtime (2.57 / 3.09 on 1)
-                 "runtime": "onnx_encoder"},
+        # CPU default (issue 27): "balanced" with fewer prompts, chosen by what the areas are
+        # for, DMESA's pose AUC@10 (temple, strecha, rgbd, indoor; XFeat+LighterGlue and
+        # ALIKED+LightGlue; the table in docs/performance.md)
+        "fast": {**BALANCED, **FAST_CHANGE},
+        # CPU, the default before issue 27, chosen from the table of `a2pm bench segment`
+        "balanced": BALANCED,
         # GPU: the stock geometry, thresholds and the paper's 32x32 grid
         "quality": {"encoder_side": 1024, "pad_square": True, "mask_stride": 4,
                     "points_per_side": 32, "points_per_batch": 128,

@@ -22,6 +22,7 @@ GRID_CONF: Mapping[str, Any] = {
     **COMMON_CONF,
     "checkpoint": None,        # choice: None = the weights the package ships (MobileSAM only)
     "points_per_side": 16,     # bench (a2pm bench segment): 16x16 keeps the boxes on CPU; paper 32
+                               # (MobileSAM's CPU default, preset fast: 8x8, issue 27)
     "points_per_batch": 16,    # bench: on CPU 16 beat 64 by ~25% (tensors > 32 MB page-fault)
     "pred_iou_thresh": 0.88,   # SAM automatic mask generator default
     "stability_thresh": 0.95,  # SAM automatic mask generator default (stability_score_thresh)

@@ -152,7 +152,7 @@ def test_bad_segmenter_settings_are_refused_by_field_before_any_work(data_dir, t
     good = subset(data_dir, "rgbd", ["rgbd_1_2"], tmp_path / "good")
     args = ("--data", str(good), "--matcher", "xfeat", "--area", "dmesa", "--no-cache")
     msg = bad_run(tmp_path, capsys, *args, "--segmenter-preset", "turbo")
-    assert "preset" in msg and "turbo" in msg and "fast" in msg and "quality" in msg
+    assert "preset" in msg and "turbo" in msg and "fast, balanced, quality" in msg
     msg = bad_run(tmp_path, capsys, *args, "--segmenter-conf", "{points_per_side: 8}")
     assert "--segmenter-conf" in msg and "JSON" in msg
     assert "JSON object" in bad_run(tmp_path, capsys, *args, "--segmenter-conf", "[8]")

@@ -230,6 +230,28 @@ def test_settings_presets_and_versions():
             get_segmenter("mobilesam", bad, device="cpu")
 
 
+def test_cpu_presets_name_their_settings():
+    from a2pm.segmentation.mobilesam import BALANCED, FAST_CHANGE, MobileSamSegmenter
+    default = get_segmenter("mobilesam", device="cpu")
+    assert default.conf["preset"] == "fast"
+    for key, value in {**BALANCED, **FAST_CHANGE}.items():  # the default is what the conf says
+        assert default.conf[key] == value, key
+    assert set(MobileSamSegmenter.presets) == {"fast", "balanced", "quality"}
+    balanced = get_segmenter("mobilesam", {"preset": "balanced"}, device="cpu")
+    assert balanced.conf["points_per_side"] == 16 and balanced.conf["runtime"] == "onnx_encoder"
+    assert FAST_CHANGE and all(default.conf[k] != balanced.conf[k] for k in FAST_CHANGE)
+    assert default.version != balanced.version  # not one cache entry for both
+    quality = get_segmenter("mobilesam", {"preset": "quality"}, device="cpu")
+    assert quality.conf["points_per_side"] == 32
+    # a setting over a preset wins over it
+    assert get_segmenter("mobilesam", {"preset": "balanced", "points_per_side": 10},
+                         device="cpu").conf["points_per_side"] == 10
+    for bad in ("Fast", "", "turbo"):
+        with pytest.raises(ConfigError, match="fast, balanced, quality") as err:
+            get_segmenter("mobilesam", {"preset": bad}, device="cpu")
+        assert err.value.field == "preset"
+
+
 def test_segmentation_record():
     boxes = np.array([[0, 0, 10, 10]], float)
     seg = Segmentation(boxes, np.array([0.9]), (20, 30))
