@@ -252,6 +252,19 @@ def test_cpu_presets_name_their_settings():
         assert err.value.field == "preset"
 
 
+def test_bench_table_rows_name_their_settings():
+    from a2pm.bench.segment import VARIANTS, variant_conf
+    default = get_segmenter("mobilesam", device="cpu").settings
+    assert variant_conf(default, {"preset": "balanced"}) == {"preset": "balanced"}
+    row = variant_conf(default, {"points_per_side": 12})
+    assert row == {**default, "points_per_side": 12} and default["points_per_side"] == 8
+    # every row builds, and the one that repeats the default resolves to its settings
+    same = [label for label, o in VARIANTS
+            if get_segmenter("mobilesam", variant_conf(default, o), device="cpu").settings
+            == default]
+    assert same == ["grid 8x8"]
+
+
 def test_segmentation_record():
     boxes = np.array([[0, 0, 10, 10]], float)
     seg = Segmentation(boxes, np.array([0.9]), (20, 30))
