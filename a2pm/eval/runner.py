@@ -70,7 +70,7 @@ def json_safe(value):
 def evaluate_set(evalset: EvalSet, matcher: PointMatcher, size: int = 640, area: str = "none",
                  progress: bool = True, pipeline=None, estimator: str = "opencv",
                  estimator_threshold: float | None = None, auto_conf=None,
-                 area_conf: dict | None = None) -> dict:
+                 area_conf: dict | None = None, segmenter_conf: dict | None = None) -> dict:
     """Evaluate ``matcher`` (alone, or inside ``area`` pairs) on every pair of ``evalset``.
 
     ``pipeline``: the :class:`a2pm.pipeline.Pipeline` to run area methods with (its
@@ -86,21 +86,28 @@ def evaluate_set(evalset: EvalSet, matcher: PointMatcher, size: int = 640, area:
     says what ran (``area_used``) and why (``auto_reason``).  Plain rows carry the same
     figures of the whole-image match (``evidence``), the rule's input.
     ``area_conf``: the area matcher's overrides (recorded in the result when given).
+    ``segmenter_conf``: the segmenter's settings for area methods (a preset and/or
+    overrides, :mod:`a2pm.segmentation`); None: its defaults.
     """
     check_eval_args(area, size, estimator, estimator_threshold)
     from ..auto_area import evidence, make_auto_conf
     from ..pipeline import Pipeline, match_whole  # the pipeline imports every model
+    from ..segmentation import get_segmenter
 
     auto = make_auto_conf(auto_conf)
 
     if area != "none" and pipeline is None:
         pipeline = Pipeline(device=matcher.device)
+    segmenter = None  # built here too: its settings checked before any work, then recorded
+    if area != "none":
+        segmenter = get_segmenter(pipeline.conf["segmenter"], segmenter_conf, pipeline.device)
 
     def run(image0, image1):
         if area == "none":
             return match_whole(matcher, image0, image1, size)
         return pipeline.match(image0, image1, area=area, matcher=matcher.name, size=size,
                               matcher_conf=dict(matcher.conf), area_conf=area_conf,
+                              segmenter_conf=segmenter_conf,
                               **({"auto_conf": auto_conf} if area == "auto" else {}))
 
     rows = []
@@ -112,9 +119,11 @@ def evaluate_set(evalset: EvalSet, matcher: PointMatcher, size: int = 640, area:
         if not warmed:  # model loading is not part of the method's time
             run(image0, image1)
             warmed = True
-        if area not in ("none", "auto"):  # per-image products (segmentation, descriptor maps)
-            pipeline.prepare(image0, area, area_conf)  # are cached before the clock starts, as
-            pipeline.prepare(image1, area, area_conf)  # for a service that saw the images before
+        if area not in ("none", "auto"):  # per-image products (segmentation, descriptor
+            # maps) are cached before the clock starts, as for a service that saw the
+            # images before: they cost once per image
+            for image in (image0, image1):
+                pipeline.prepare(image, area, area_conf, segmenter_conf=segmenter_conf)
         t0 = time.perf_counter()
         result = run(image0, image1)
         seconds = time.perf_counter() - t0
@@ -143,6 +152,7 @@ def evaluate_set(evalset: EvalSet, matcher: PointMatcher, size: int = 640, area:
         "size": size,
         "estimator": estimator,
         "estimator_threshold": estimator_threshold,
+        **({"segmenter": segmenter.describe()} if segmenter is not None else {}),
         "n_pairs": len(rows),
         "seconds_per_pair": float(np.mean([r["seconds"] for r in rows])),
         "summary": summarize(evalset.kind, rows, evalset.has_depth),
