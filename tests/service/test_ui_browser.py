@@ -149,7 +149,7 @@ def run_match(driver, timeout: float = 120.0) -> dict:
     wait(driver, lambda d: result.get_attribute("data-state") in ("done", "error"), timeout,
          "the match")
     return {k: result.get_attribute(f"data-{k}") for k in
-            ("state", "matches", "drawn", "inliers", "area-boxes", "scale", "dx")}
+            ("state", "matches", "drawn", "inliers", "area-boxes", "screened", "scale", "dx")}
 
 
 def page_ids(driver) -> list[str]:
@@ -293,6 +293,9 @@ def test_dmesa_area_pairs_drawn_and_screenshot(browser, server, http, pair, tmp_
     assert api["settings"]["area"] == "dmesa" and api["settings"]["size"] == SIZE
     assert api["areas"], "DMESA found no area pair on this pair"
     assert int(seen["area-boxes"]) == len(api["areas"])
+    # the proposals the support screen dropped: in the answer, drawn dashed
+    assert "screened_out" in api and int(seen["screened"]) == len(api["screened_out"])
+    assert len(api["areas"]) + len(api["screened_out"]) <= api["n_area_pairs"]
     assert int(seen["matches"]) == api["matches"]["count"]
     legend = browser.execute_script(
         "return [...document.querySelectorAll('#legend-areas li')].map(li => li.textContent)")

@@ -27,6 +27,7 @@ def test_match_result_of_a_worker(tmp_path):
     assert out["pose"]["model"] == "essential" and out["pose"]["R"].shape == (3, 3)
     assert out["versions"]["a2pm"] and out["settings"]["matcher"] == "sift"
     assert out["area_used"] == "none" and out["auto_reason"] is None
+    assert out["screened_out"] == [] and out["n_area_pairs"] == 0  # no area stage ran
     out = _run_match(pipeline, {"image0": a, "image1": b, "options": {**opts, "area": "auto"}})
     assert out["area_used"] == "none" and out["auto_reason"]["figures"]["n_matches"] == n
 
