@@ -14,6 +14,12 @@ threads (at least 1), and returns their results in order; with one torch thread,
 ``A2PM_PARALLEL_IMAGES=0``, it runs them one after the other. An exception of either
 propagates after both have ended. torch's thread count is per OS thread (an OpenMP
 setting), so the caller's own count is restored afterwards.
+
+Its users: a pair's per-image products (:meth:`a2pm.pipeline.Pipeline._prepare_pair`), a
+matcher's two sides (``PointMatcher._match_per_image``), and DMESA's area pairs beside the
+whole-image match that screens them (``Pipeline._match_by_areas``).  The service's
+workers have one thread each; a never-seen pair's match job is lent the idle worker's
+core (:mod:`service.prepare_split`), so these run at once there too.
 """
 
 from __future__ import annotations
@@ -24,7 +30,7 @@ from typing import Any, Callable
 
 import torch
 
-__all__ = ["both", "parallel_enabled"]
+__all__ = ["both", "can_run_both", "parallel_enabled", "with_threads"]
 
 
 def parallel_enabled() -> bool:
@@ -32,7 +38,13 @@ def parallel_enabled() -> bool:
     return os.environ.get("A2PM_PARALLEL_IMAGES", "1").strip().lower() not in ("0", "false", "no")
 
 
-def _with_threads(n: int, fn: Callable[[], Any]) -> Any:
+def can_run_both() -> bool:
+    """Whether :func:`both` would run its two jobs at once here (2 torch threads or more)."""
+    return torch.get_num_threads() >= 2 and parallel_enabled()
+
+
+def with_threads(n: int, fn: Callable[[], Any]) -> Any:
+    """``fn()`` on ``n`` torch threads in this OS thread, the count before restored after."""
     before = torch.get_num_threads()
     torch.set_num_threads(n)
     try:
@@ -43,22 +55,21 @@ def _with_threads(n: int, fn: Callable[[], Any]) -> Any:
 
 def both(fn0: Callable[[], Any], fn1: Callable[[], Any]) -> tuple[Any, Any]:
     """``(fn0(), fn1())``, computed at once when there are at least 2 torch threads."""
-    total = torch.get_num_threads()
-    if total < 2 or not parallel_enabled():
+    if not can_run_both():
         return fn0(), fn1()
-    each = max(1, total // 2)
+    each = max(1, torch.get_num_threads() // 2)
     out: dict[str, Any] = {}
 
     def second() -> None:
         try:
-            out["value"] = _with_threads(each, fn1)
+            out["value"] = with_threads(each, fn1)
         except BaseException as exc:  # noqa: BLE001 - re-raised in the caller's thread
             out["error"] = exc
 
     worker = threading.Thread(target=second, name="a2pm-image1", daemon=True)
     worker.start()
     try:
-        first = _with_threads(each, fn0)
+        first = with_threads(each, fn0)
     finally:
         worker.join()
     if "error" in out:

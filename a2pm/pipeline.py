@@ -29,10 +29,11 @@ from .config import merge_conf
 from .device import resolve_device
 from .errors import ConfigError
 from .fusion import AreaFusion, FusionResult
+from .fusion.matching import match_global
 from .geometry import (Pose, check_estimator, check_intrinsics, estimate_fundamental,
                        estimate_pose, scale_intrinsics)
 from .image_io import check_image, longer_side_scale, resize_longer
-from .parallel import both
+from .parallel import both, can_run_both
 from .point_matchers import Matches, available_matchers, get_matcher
 from .segmentation import get_segmenter
 
@@ -421,11 +422,23 @@ class Pipeline:
         (:class:`a2pm.fusion.AreaFusion` with ``pm``), the stages timed in ``timer``.
         ``global_matches``: the whole-image matches when already made (else the fusion
         makes them when it needs them)."""
-        with timer("area_matching"):
-            pairs = am.match_areas(image0, image1, *graphs)
-        n_pairs = len(pairs)
         fusion = self._part("fusion", "gam", {"size": size, "global_size": size,
                                               **(fusion_conf or {})})
+        if global_matches is None and fusion.screens() and can_run_both():
+            # two jobs that need nothing of each other: the area pairs and the whole-image
+            # matches that screen them, at once (one torch thread each on 2)
+            def areas():
+                with timer("area_matching"):
+                    return am.match_areas(image0, image1, *graphs)
+
+            def whole():
+                with timer("global_matching"):
+                    return match_global(pm, image0, image1, fusion.conf["global_size"])
+            pairs, global_matches = both(areas, whole)
+        else:
+            with timer("area_matching"):
+                pairs = am.match_areas(image0, image1, *graphs)
+        n_pairs = len(pairs)
         fused: FusionResult = fusion(pm, image0, image1, pairs, global_matches=global_matches,
                                      timings=timer.timings)
         passed, dropped = _split_screened(pairs, fused.screened)

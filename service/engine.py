@@ -79,6 +79,14 @@ class Engine:
         (:mod:`service.prepare_split`)."""
         return None
 
+    def unreserve(self, workers: list) -> None:
+        """Give back places of :meth:`reserve` that ran no job."""
+
+    def borrow_threads(self, n: int) -> int | None:
+        """torch threads for a job run on one of ``n`` reserved workers while the others stay
+        idle (their cores lent to it); None: this engine cannot lend cores."""
+        return None
+
     def describe(self) -> list[dict]:
         """One dict per worker / replica (``/v1/info``'s ``workers``)."""
         raise NotImplementedError

@@ -254,6 +254,14 @@ class WorkerPool(Engine):
             return None
         return taken
 
+    def unreserve(self, workers: list) -> None:
+        for w in workers:
+            self._idle.put_nowait(w)
+
+    def borrow_threads(self, n: int) -> int | None:
+        """The workers of one machine share its cores: ``n`` workers' threads."""
+        return self._threads * n if n > 1 else None
+
     def overload_message(self) -> str:
         return (f"all {self.size} workers are busy and the queue of "
                 f"{self.settings.queue_size} is full; retry later")

@@ -18,6 +18,10 @@ cache, and then the ``"match"`` job, which finds both images' products there.
   one match job does everything, as before.  No work is done twice: the match job
   finds the products cached, and the cache's lease makes a concurrent request for the
   same image wait for its result rather than compute it again.
+* **The match after a split** runs on one of the two workers with both's torch threads,
+  the other kept out of the pool meanwhile (its core is lent, not shared): DMESA's area
+  pairs and the whole-image match at once, then each crop's two sides
+  (:func:`a2pm.parallel.both`).  The answer's ``jobs[-1].threads`` says so.
 * **Faults**: a worker dying under one image's prepare job fails the request with 502
   ``worker_died`` (no retry: an image that kills a worker would kill a second one); the
   other image's prepare job finishes and its product stays cached; the pool replaces
@@ -84,7 +88,7 @@ def job_record(name: str, out: dict) -> dict:
             "cpu": out.get("cpu_seconds"),
             "started": out.get("started"), "ended": out.get("ended"),
             "stages": {k: float(v) for k, v in out.get("timings", {}).items()},
-            "cache_hits": dict(out.get("cache_hits", {}))}
+            "cache_hits": dict(out.get("cache_hits", {})), "threads": out.get("threads")}
 
 
 async def _prepare_both(engine, payload: dict, deadline: float, workers: list) -> list:
@@ -96,6 +100,25 @@ async def _prepare_both(engine, payload: dict, deadline: float, workers: list) -
                                              deadline, admitted=True, worker=workers[i]))
             for i in (0, 1)]
     return await asyncio.shield(asyncio.gather(*jobs, return_exceptions=True))
+
+
+async def _match(engine, payload: dict, deadline: float, decision: str) -> dict:
+    """The match job.  After a split both workers are idle again: the match runs on one of
+    them with both's torch threads (DMESA's area pairs and the whole-image match at once,
+    then each crop's two sides: :func:`a2pm.parallel.both`) while the other is kept out of
+    the pool, so no other job shares its core.  When one was taken meanwhile, or the engine
+    cannot lend a core (Ray: a replica's CPUs are its own), the match runs as always."""
+    lent = engine.reserve(2) if decision in ("split", "fallback") else None
+    threads = engine.borrow_threads(len(lent)) if lent else None
+    if not threads:
+        if lent:
+            engine.unreserve(lent)
+        return await engine.run("match", payload, deadline, admitted=True)
+    try:
+        return await engine.run("match", {**payload, "threads": threads}, deadline,
+                                admitted=True, worker=lent[0])
+    finally:
+        engine.unreserve(lent[1:])
 
 
 async def run_match(engine, payload: dict, deadline: float, admitted: bool, seen: SeenImages,
@@ -133,7 +156,7 @@ async def run_match(engine, payload: dict, deadline: float, admitted: bool, seen
                     raise r
             if not all(isinstance(r, dict) for r in results):
                 decision = "fallback"
-        out = await engine.run("match", payload, deadline, admitted=True)
+        out = await _match(engine, payload, deadline, decision)
     finally:
         if not admitted:
             engine.release()

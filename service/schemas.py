@@ -207,6 +207,9 @@ class JobOut(BaseModel):
     ended: float | None = Field(None, description="wall clock (Unix s) it ended (prepare)")
     stages: dict[str, float] = Field(description="seconds per stage in the job")
     cache_hits: dict[str, bool] = Field(description="which products it found cached")
+    threads: int | None = Field(None, description="torch threads it ran on when more than its "
+                                                  "worker's own: a split match borrows the "
+                                                  "other idle worker's core")
 
 
 class ScreenedOut(BaseModel):

@@ -60,6 +60,17 @@ def _compute_versions(pipeline) -> dict:
 
 
 def _run_match(pipeline, payload: dict) -> dict:
+    """``payload["threads"]``: torch threads for this job when the route lent it an idle
+    worker's core too (:mod:`service.prepare_split`), else the worker's own."""
+    threads = payload.get("threads")
+    if threads:
+        from a2pm.parallel import with_threads
+        return {**with_threads(int(threads), lambda: _match(pipeline, payload)),
+                "threads": int(threads)}
+    return _match(pipeline, payload)
+
+
+def _match(pipeline, payload: dict) -> dict:
     o = payload["options"]
     t0 = time.perf_counter()
     r = pipeline.match(payload["image0"], payload["image1"], area=o["area"], matcher=o["matcher"],

@@ -34,6 +34,11 @@ class AreaFusion:
     def __init__(self, conf: Mapping[str, Any] | None = None):
         self.conf = make_conf(conf)
 
+    def screens(self) -> bool:
+        """Whether the proposals are screened by the whole-image matches (so those are needed
+        before any area crop is matched, whatever the pairs)."""
+        return self.conf["select_by"] == "support" or self.conf["min_support"] is not None
+
     def __call__(self, matcher, image0: np.ndarray, image1: np.ndarray, area_pairs: Any,
                  global_matches: GlobalMatches = None,
                  timings: dict[str, float] | None = None) -> FusionResult:
@@ -69,8 +74,7 @@ class AreaFusion:
                              self.conf["global_size"])
         global_matches = call_once(global_matches)
         support, passed = None, list(range(len(area_pairs)))
-        if area_pairs and (self.conf["select_by"] == "support"
-                           or self.conf["min_support"] is not None):
+        if area_pairs and self.screens():
             counts = support_counts(area_pairs, resolve_global(global_matches))
             passed = [int(i) for i in np.flatnonzero(support_screen(
                 counts, self.conf["min_support"], self.conf["min_joining"]))]

@@ -125,3 +125,40 @@ def test_a_per_image_matcher_extracts_the_two_sides_of_its_pairs_at_once(data_di
     for (c0, c1), m in zip(pairs, together):
         assert (m.points0 < [c0.shape[1], c0.shape[0]]).all()
         assert (m.points1 < [c1.shape[1], c1.shape[0]]).all()
+
+
+def test_dmesa_area_pairs_and_the_whole_image_match_run_at_once(tmp_path, data_dir, two_threads,
+                                                                monkeypatch):
+    import a2pm.pipeline as pipeline_module
+
+    root = data_dir / "rgbd"
+    row = json.loads((root / "pairs.jsonl").read_text().splitlines()[0])
+    a, b = read_image(root / row["image0"]), read_image(root / row["image1"])
+    pipe = Pipeline({"area": "dmesa", "matcher": "sift"}, cache=Cache(tmp_path / "cache"))
+    pipe.match(a, b)  # both images prepared: what follows is the match from the cache
+    am = pipe.area_matcher("dmesa")
+    meet = threading.Barrier(2, timeout=60)  # broken unless both run together
+    seen = []
+
+    def waiting(name, fn):
+        def run(*args, **kwargs):
+            if meet is not None:
+                meet.wait()
+            seen.append((name, threading.current_thread().name, torch.get_num_threads()))
+            return fn(*args, **kwargs)
+        return run
+
+    monkeypatch.setattr(am, "match_areas", waiting("areas", am.match_areas))
+    monkeypatch.setattr(pipeline_module, "match_global",
+                        waiting("whole", pipeline_module.match_global))
+    together = pipe.match(a, b)
+    assert sorted(seen) == [("areas", "MainThread", 1), ("whole", "a2pm-image1", 1)]
+    assert {"area_matching", "global_matching"} <= set(together.timings)
+    # one after the other (switched off): the same area pairs, crops and matches
+    monkeypatch.setenv("A2PM_PARALLEL_IMAGES", "0")
+    meet = None
+    alone = pipe.match(a, b)
+    assert together.n_area_pairs == alone.n_area_pairs > 0
+    assert [x.box0 for x in together.areas] == [x.box0 for x in alone.areas]
+    assert np.array_equal(together.matches.points0, alone.matches.points0)
+    assert np.array_equal(together.matches.points1, alone.matches.points1)

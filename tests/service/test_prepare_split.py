@@ -1,6 +1,6 @@
 """Never-seen pairs on a real pool of 2 (service.prepare_split): each image prepared on its
 own worker at once (proven by the workers' pids and the overlap of the two jobs' wall-clock
-spans; on two Ray replicas too), the same answer as one worker doing everything
+spans; on two Ray replicas too), the match then on both workers' threads (the pool), the same answer as one worker doing everything
 (A2PM_PREPARE_SPLIT=0), and a worker killed while it prepares one image: 502 for that
 request alone, the other image's products kept, the worker replaced."""
 
@@ -57,8 +57,13 @@ def test_a_never_seen_pair_is_prepared_on_both_workers_at_once(server):
     assert all(j["stages"]["segmentation"] > 0 for j in prep.values())
     assert body["cache_hits"] == {"segmentation0": True, "segmentation1": True}
     assert body["timings"]["prepare"] > 0
+    # the match job then runs on one worker with both's threads (the pool lends the idle
+    # worker's core; a Ray replica's CPUs are its own)
+    lent = 2 * workers(server.url)[0]["threads"] if server.engine == "embedded" else None
+    assert body["jobs"][-1]["threads"] == lent
     again = match(server.url, pair(11)).json()  # known now: the match job alone
     assert again["prepare"] == "seen" and [j["job"] for j in again["jobs"]] == ["match"]
+    assert again["jobs"][0]["threads"] is None
     assert again["matches"]["points0"] == body["matches"]["points0"]
     metrics = httpx.get(server.url + "/metrics", timeout=30).text
     assert 'a2pm_prepare_split_total{decision="split"}' in metrics
