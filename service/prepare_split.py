@@ -18,10 +18,10 @@ cache, and then the ``"match"`` job, which finds both images' products there.
   one match job does everything, as before.  No work is done twice: the match job
   finds the products cached, and the cache's lease makes a concurrent request for the
   same image wait for its result rather than compute it again.
-* **The match after a split** runs on one of the two workers with both's torch threads,
-  the other kept out of the pool meanwhile (its core is lent, not shared): DMESA's area
-  pairs and the whole-image match at once, then each crop's two sides
-  (:func:`a2pm.parallel.both`).  The answer's ``jobs[-1].threads`` says so.
+* **An area match with two workers idle** (after a split, or of known images) runs on one
+  of them with both's torch threads, the other kept out of the pool meanwhile (its core is
+  lent, not shared): DMESA's area pairs and the whole-image match at once, then each crop's
+  two sides (:func:`a2pm.parallel.both`).  The answer's ``jobs[-1].threads`` says so.
 * **Faults**: a worker dying under one image's prepare job fails the request with 502
   ``worker_died`` (no retry: an image that kills a worker would kill a second one); the
   other image's prepare job finishes and its product stays cached; the pool replaces
@@ -102,13 +102,19 @@ async def _prepare_both(engine, payload: dict, deadline: float, workers: list) -
     return await asyncio.shield(asyncio.gather(*jobs, return_exceptions=True))
 
 
+#: the decisions whose match job may borrow an idle worker's core: an area match of a lone
+#: request ("plain" gains nothing: one LightGlue pass; "off" is the unsplit baseline)
+LEND = ("split", "fallback", "seen", "same")
+
+
 async def _match(engine, payload: dict, deadline: float, decision: str) -> dict:
-    """The match job.  After a split both workers are idle again: the match runs on one of
-    them with both's torch threads (DMESA's area pairs and the whole-image match at once,
-    then each crop's two sides: :func:`a2pm.parallel.both`) while the other is kept out of
-    the pool, so no other job shares its core.  When one was taken meanwhile, or the engine
-    cannot lend a core (Ray: a replica's CPUs are its own), the match runs as always."""
-    lent = engine.reserve(2) if decision in ("split", "fallback") else None
+    """The match job.  With two workers idle (after a split they are again) the match runs on
+    one of them with both's torch threads (DMESA's area pairs and the whole-image match at
+    once, then each crop's two sides: :func:`a2pm.parallel.both`) while the other is kept
+    out of the pool, so no other job shares its core.  Under load (fewer than two idle), or
+    where the engine cannot lend a core (Ray: a replica's CPUs are its own), the match runs
+    on one worker as always."""
+    lent = engine.reserve(2) if decision in LEND else None
     threads = engine.borrow_threads(len(lent)) if lent else None
     if not threads:
         if lent:

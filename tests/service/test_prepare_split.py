@@ -1,6 +1,7 @@
 """Never-seen pairs on a real pool of 2 (service.prepare_split): each image prepared on its
 own worker at once (proven by the workers' pids and the overlap of the two jobs' wall-clock
-spans; on two Ray replicas too), the match then on both workers' threads (the pool), the same answer as one worker doing everything
+spans; on two Ray replicas too), an area match with both workers idle on both's threads (the
+pool lends a core), the same answer as one worker doing everything
 (A2PM_PREPARE_SPLIT=0), and a worker killed while it prepares one image: 502 for that
 request alone, the other image's products kept, the worker replaced."""
 
@@ -63,7 +64,7 @@ def test_a_never_seen_pair_is_prepared_on_both_workers_at_once(server):
     assert body["jobs"][-1]["threads"] == lent
     again = match(server.url, pair(11)).json()  # known now: the match job alone
     assert again["prepare"] == "seen" and [j["job"] for j in again["jobs"]] == ["match"]
-    assert again["jobs"][0]["threads"] is None
+    assert again["jobs"][0]["threads"] == lent  # both workers idle again: the core lent too
     assert again["matches"]["points0"] == body["matches"]["points0"]
     metrics = httpx.get(server.url + "/metrics", timeout=30).text
     assert 'a2pm_prepare_split_total{decision="split"}' in metrics
@@ -137,4 +138,5 @@ def test_plain_pairs_are_not_split(server, options):
     r = httpx.post(server.url + "/v1/match", files=pair(51), data={"options": options},
                    timeout=600)
     assert r.status_code == 200 and r.json()["prepare"] == "plain"
+    assert r.json()["jobs"][0]["threads"] is None  # one whole-image match: nothing to lend
     assert np.asarray(r.json()["matches"]["points0"]).shape[1:] == (2,)
