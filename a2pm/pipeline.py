@@ -180,13 +180,15 @@ class Pipeline:
     """Area-to-point matching with models and caches reused across calls."""
 
     default_conf = {
-        # choice (issue 11): the best measured combination over the dev pose sets at <= 3 s a
-        # warm 640x480 pair on 2 CPU cores (docs/results.md, "Which combination is best"):
-        # ALIKED+LightGlue alone, AUC@10 mean 76.9 over indoor / kitti00 / rgbd against 76.2
-        # for DMESA + ALIKED+LightGlue (1.8-2.2 s, 1.7-1.9x plain's 0.9-1.2 s since issue 13's
-        # speed-ups; +7.5 on temple, -1.2 on kitti00) and 73.4 for DMESA + XFeat+LighterGlue.
-        # area="dmesa" / "mesa" on request.
-        "area": "none",
+        # choice (issue 28's rule: auto becomes the default where it beats none over the dev
+        # pose sets): area="auto" (a2pm.auto_area: DMESA only where the whole-image match is
+        # weak), AUC@10 mean over indoor / kitti00 / rgbd / strecha / temple at 640 82.3
+        # against 82.1 for DMESA and 81.4 for none with ALIKED+LightGlue, 77.2 / 77.2 / 73.7
+        # with XFeat+LighterGlue (README, "area=auto"); a pair it skips costs plain's time and
+        # no segmentation, one it runs DMESA on 1.7-1.9x plain's.  The matcher (issue 11): the
+        # best within 3 s a warm 640x480 pair on 2 CPU cores.  "none" / "dmesa" / "mesa" on
+        # request.
+        "area": "auto",
         "matcher": "aliked_lightglue",
         "segmenter": "mobilesam",  # SPEC 8: the only segmenter whose weights a package ships
         "size": 640,              # paper: 480 ("small") or 640 ("large"); choice: 640, the eval default

@@ -88,8 +88,8 @@ class Settings(BaseSettings):
                                          "~100 MB once its images are decoded")
     device: str = Field("auto", description="torch device of the workers: auto, cpu, cuda[:N]")
     area: Literal["dmesa", "mesa", "none", "auto"] = Field(
-        "none", description="default area method (Pipeline.default_conf: the best measured at "
-                            "<= 3 s a pair, docs/results.md)")
+        "auto", description="default area method (Pipeline.default_conf: auto, the areas only "
+                            "where the whole-image match is weak; README, 'area=auto')")
     matcher: str = Field("aliked_lightglue",
                          description="default point matcher (Pipeline.default_conf)")
     size: int = Field(640, ge=32, le=4096, description="default matcher input size (longer side, px)")

@@ -131,8 +131,10 @@ def _diagnostics_table(results: list[dict]) -> str:
 
 def _combinations_table(results: list[dict]) -> str:
     """AUC@10 of each (area, matcher, size, estimator) on every pose set, and the mean over
-    the pose sets that every well-covered combination (run on all but at most two of the
-    sets) was run on: the fair comparison; a combination missing one of those gets none."""
+    the pose sets that every well-covered combination (run on all but at most one of the
+    sets) was run on: the fair comparison; a combination missing one of those gets none.
+    (At most one: the area methods' rows cover the five dev pose sets but not the rectified
+    one; at most two let XFeat*'s four plain sets cut the mean down to three.)"""
     pose = [r for r in results if r["kind"] in ("pose", "rectified")]
     combos: dict[tuple, dict[str, float]] = defaultdict(dict)
     for r in pose:
@@ -141,7 +143,7 @@ def _combinations_table(results: list[dict]) -> str:
     if len(combos) < 2:
         return ""
     sets = sorted({s for c in combos.values() for s in c})
-    covered = [c for c in combos.values() if len(c) >= len(sets) - 2]
+    covered = [c for c in combos.values() if len(c) >= len(sets) - 1]
     common = [s for s in sets if all(s in c for c in covered)]
     rows = []
     for (area, matcher, size, est), by_set in combos.items():
@@ -196,7 +198,7 @@ def render_results_page(results: list[dict], command: str, not_run: list[str] = 
         lines += ["## Which combination is best", "",
                   "AUC@10 of every area method + matcher on every pose set (`-`: not run), "
                   "best first by the mean over the sets that every combination run on all but at "
-                  "most two of them shares (a combination missing one of those gets no mean). "
+                  "most one of them shares (a combination missing one of those gets no mean). "
                   f"The pipeline's and the service's default is area `{d['area']}`, matcher "
                   f"`{d['matcher']}`, size {d['size']}, estimator `{d['estimator']}` "
                   "(`a2pm.pipeline.Pipeline.default_conf`; the README says why).", "",

@@ -20,7 +20,7 @@ def register(commands, bench) -> None:
     b.add_argument("--requests", type=positive_int, default=8, help="timed requests per concurrency")
     b.add_argument("--workers", type=positive_int, default=None,
                    help="workers of the served app (default: the number of cores)")
-    b.add_argument("--area", default=None, help="default: the service's default (dmesa)")
+    b.add_argument("--area", default=None, help="default: the service's default (auto)")
     b.add_argument("--matcher", default=None, help="default: the service's default (aliked_lightglue)")
     b.add_argument("--size", type=positive_int, default=None, help="default: the service's (640)")
     b.add_argument("--engine", choices=("embedded", "ray"), default="embedded",

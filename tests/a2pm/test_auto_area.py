@@ -129,4 +129,7 @@ def test_evidence_and_decide_on_known_figures():
     few = evidence(m.select(np.arange(5)), (480, 640, 3), (480, 640, 3), 640, conf)
     assert few["n_inliers"] == 0 and few["coverage"] == 0.0
     chosen, reason = decide(few, conf)
+    # the fitted rule looks at the ratio and the coverage (min_inliers 0: not looked at)
+    assert chosen == "dmesa" and set(reason["weak"]) == {"inlier_ratio", "coverage"}
+    chosen, reason = decide(few, make_auto_conf({"min_inliers": 50}))
     assert chosen == "dmesa" and "n_inliers" in reason["weak"]

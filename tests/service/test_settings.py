@@ -13,7 +13,7 @@ from service.settings import Settings, default_workers
 
 def test_defaults_and_environment(monkeypatch):
     s = Settings()
-    assert s.workers == default_workers() and s.area == "none" and s.api_key is None
+    assert s.workers == default_workers() and s.area == "auto" and s.api_key is None
     assert (s.area, s.matcher, s.estimator) == tuple(
         Pipeline.default_conf[k] for k in ("area", "matcher", "estimator"))
     monkeypatch.setenv("A2PM_QUEUE_SIZE", "5")
