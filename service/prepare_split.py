@@ -18,7 +18,8 @@ cache, and then the ``"match"`` job, which finds both images' products there.
   one match job does everything, as before.  No work is done twice: the match job
   finds the products cached, and the cache's lease makes a concurrent request for the
   same image wait for its result rather than compute it again.
-* **An area match with two workers idle** (after a split, or of known images) runs on one
+* **An area match of a request alone in the service** with two workers idle (after a
+  split, or of known images) runs on one
   of them with both's torch threads, the other kept out of the pool meanwhile (its core is
   lent, not shared): DMESA's area pairs and the whole-image match at once, then each crop's
   two sides (:func:`a2pm.parallel.both`).  The answer's ``jobs[-1].threads`` says so.
@@ -108,13 +109,17 @@ LEND = ("split", "fallback", "seen", "same")
 
 
 async def _match(engine, payload: dict, deadline: float, decision: str) -> dict:
-    """The match job.  With two workers idle (after a split they are again) the match runs on
-    one of them with both's torch threads (DMESA's area pairs and the whole-image match at
+    """The match job.  For a request alone in the service, with two workers idle (after a
+    split they are again), the match runs on one of them with both's torch threads (DMESA's area pairs and the whole-image match at
     once, then each crop's two sides: :func:`a2pm.parallel.both`) while the other is kept
     out of the pool, so no other job shares its core.  Under load (fewer than two idle), or
     where the engine cannot lend a core (Ray: a replica's CPUs are its own), the match runs
     on one worker as always."""
-    lent = engine.reserve(2) if decision in LEND else None
+    # lent only to a request alone in the service: with others in flight two jobs on two
+    # cores beat one job on two (a2pm bench service at concurrency 2 and 4 lost 12 % of its
+    # throughput when any request finding two workers idle took both)
+    alone = engine.admitted <= 1
+    lent = engine.reserve(2) if decision in LEND and alone else None
     threads = engine.borrow_threads(len(lent)) if lent else None
     if not threads:
         if lent:

@@ -66,7 +66,7 @@ def _post(http, blob0: bytes, blob1: bytes, options: dict | None = None) -> dict
     body = r.json()
     return {"seconds": seconds, "prepare": body.get("prepare"),
             "jobs": [{k: j.get(k) for k in ("job", "worker", "worker_pid", "queue", "seconds",
-                                                   "cpu", "stages")}
+                                                   "cpu", "stages", "threads")}
                      for j in body.get("jobs", [])],
             "timings": {k: round(v, 4) for k, v in body["timings"].items()}}
 
