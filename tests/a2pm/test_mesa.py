@@ -198,8 +198,10 @@ def pair_images(rgbd, pair_id):
 
 def test_mesa_areas_overlap_the_ground_truth_and_pruning_saves_evaluations(pipeline, rgbd):
     pair, im0, im1, depth = pair_images(rgbd, "rgbd_4_5")
-    g0, _ = pipeline.graph(im0)
-    g1, _ = pipeline.graph(im1)
+    # the 16x16 prompt grid (preset balanced): a graph rich enough for several area matches
+    # (the CPU default's 8x8 finds one here), so that de-duplication has something to do
+    g0, _ = pipeline.graph(im0, conf={"preset": "balanced"})
+    g1, _ = pipeline.graph(im1, conf={"preset": "balanced"})
     mesa = MESA(device="cpu")
     timings, counts = {}, {}
     out = mesa.match_areas(im0, im1, g0, g1, timings=timings, counts=counts)

@@ -39,11 +39,23 @@ def workers(url: str) -> list[dict]:
     return httpx.get(url + "/v1/info", timeout=30).json()["workers"]
 
 
+def all_ready(url: str, n: int = 2, timeout: float = 180) -> list[dict]:
+    """The workers (replicas) once ``n`` are ready: /readyz needs only one, and a split
+    needs two free (Ray reports its replicas as its poller sees them start)."""
+    end = time.monotonic() + timeout
+    while True:
+        now = workers(url)
+        if sum(1 for w in now if w.get("ready")) >= n or time.monotonic() > end:
+            return now
+        time.sleep(0.2)
+
+
 def match(url: str, files: dict, timeout: float = 600) -> httpx.Response:
     return httpx.post(url + "/v1/match", files=files, timeout=timeout)
 
 
 def test_a_never_seen_pair_is_prepared_on_both_workers_at_once(server):
+    all_ready(server.url)
     r = match(server.url, pair(11))
     assert r.status_code == 200, r.text
     body = r.json()
@@ -73,6 +85,7 @@ def test_a_never_seen_pair_is_prepared_on_both_workers_at_once(server):
 
 def test_the_answer_equals_that_of_one_worker_doing_everything(server, tmp_path_factory):
     pool_only(server)
+    all_ready(server.url)
     split = match(server.url, pair(31)).json()
     assert split["prepare"] == "split"
     single_server = start_server(tmp_path_factory, workers=2,
