@@ -4,6 +4,8 @@
 
 from __future__ import annotations
 
+import time
+
 import cv2
 import httpx
 import numpy as np
@@ -181,3 +183,14 @@ def engines_fixture(workers: int = 1, env: dict | None = None, engines=ENGINES):
         yield s
         s.stop()
     return server
+
+
+def all_ready(url: str, n: int = 2, timeout: float = 180) -> list[dict]:
+    """/v1/info's workers (replicas) once ``n`` are ready: /readyz needs only one, and Ray
+    reports its replicas as its poller sees them start."""
+    end = time.monotonic() + timeout
+    while True:
+        now = httpx.get(url + "/v1/info", timeout=30).json()["workers"]
+        if sum(1 for w in now if w.get("ready")) >= n or time.monotonic() > end:
+            return now
+        time.sleep(0.2)

@@ -16,7 +16,7 @@ import httpx
 import numpy as np
 import pytest
 
-from service_helpers import CHEAP, engines_fixture, png, start_server, texture
+from service_helpers import CHEAP, all_ready, engines_fixture, png, start_server, texture
 
 # DMESA's products (segmentation, dense map) are what a prepare job computes; SIFT keeps the
 # match itself cheap; the warm-up skips the segmenter (it loads on the first request)
@@ -37,17 +37,6 @@ def pair(seed: int) -> dict:
 
 def workers(url: str) -> list[dict]:
     return httpx.get(url + "/v1/info", timeout=30).json()["workers"]
-
-
-def all_ready(url: str, n: int = 2, timeout: float = 180) -> list[dict]:
-    """The workers (replicas) once ``n`` are ready: /readyz needs only one, and a split
-    needs two free (Ray reports its replicas as its poller sees them start)."""
-    end = time.monotonic() + timeout
-    while True:
-        now = workers(url)
-        if sum(1 for w in now if w.get("ready")) >= n or time.monotonic() > end:
-            return now
-        time.sleep(0.2)
 
 
 def match(url: str, files: dict, timeout: float = 600) -> httpx.Response:

@@ -16,7 +16,7 @@ import cv2
 import httpx
 import pytest
 
-from service_helpers import CHEAP, H_01, png, start_engine, start_server, texture
+from service_helpers import CHEAP, H_01, all_ready, png, start_engine, start_server, texture
 
 
 
@@ -99,7 +99,9 @@ def computing_replica(pids: list[int], within_s: float = 60.0) -> int | None:
         time.sleep(0.5)
         now = {p: cpu_seconds(p) for p in pids}
         busy = max(pids, key=lambda p: now[p] - last[p])
-        if now[busy] - last[busy] >= 0.3:  # 60 % of a core: a match, not Serve's housekeeping
+        # 30 % of a core: a match, not Serve's housekeeping (60 % missed it once in CI, the
+        # other test process busy on both cores)
+        if now[busy] - last[busy] >= 0.15:
             return busy
         last = now
     return None
@@ -116,7 +118,7 @@ def test_replica_killed_mid_request_fails_only_it(server, http):
         return {"image0": ("a.png", png(big)),
                 "image1": ("b.png", png(cv2.warpAffine(big, cv2.getRotationMatrix2D(
                     (960, 720), 2.0, 1.0), (1920, 1440))))}
-    pids = [w["pid"] for w in http.get("/v1/info").json()["workers"] if w["ready"]]
+    pids = [w["pid"] for w in all_ready(server.url) if w["ready"]]
     assert len(pids) == 2
     results = {}
 
