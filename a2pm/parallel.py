@@ -18,8 +18,8 @@ setting), so the caller's own count is restored afterwards.
 Its users: a pair's per-image products (:meth:`a2pm.pipeline.Pipeline._prepare_pair`), a
 matcher's two sides (``PointMatcher._match_per_image``), and DMESA's area pairs beside the
 whole-image match that screens them (``Pipeline._match_by_areas``).  The service's
-workers have one thread each; a never-seen pair's match job is lent the idle worker's
-core (:mod:`service.prepare_split`), so these run at once there too.
+workers have one thread each; the area match of a request alone in the service is lent
+the idle worker's core (:mod:`service.prepare_split`), so these run at once there too.
 """
 
 from __future__ import annotations
