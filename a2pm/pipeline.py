@@ -29,7 +29,6 @@ from .config import merge_conf
 from .device import resolve_device
 from .errors import ConfigError
 from .fusion import AreaFusion, FusionResult
-from .fusion.matching import match_global
 from .geometry import (Pose, check_estimator, check_intrinsics, estimate_fundamental,
                        estimate_pose, scale_intrinsics)
 from .image_io import check_image, longer_side_scale, resize_longer
@@ -435,7 +434,7 @@ class Pipeline:
 
             def whole():
                 with timer("global_matching"):
-                    return match_global(pm, image0, image1, fusion.conf["global_size"])
+                    return fusion.match_whole(pm, image0, image1)
             pairs, global_matches = both(areas, whole)
         else:
             with timer("area_matching"):

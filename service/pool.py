@@ -256,7 +256,7 @@ class WorkerPool(Engine):
 
     def unreserve(self, workers: list) -> None:
         for w in workers:
-            self._idle.put_nowait(w)
+            self._give_back(w)
 
     def borrow_threads(self, n: int) -> int | None:
         """The workers of one machine share its cores: ``n`` workers' threads."""

@@ -39,6 +39,11 @@ class AreaFusion:
         before any area crop is matched, whatever the pairs)."""
         return self.conf["select_by"] == "support" or self.conf["min_support"] is not None
 
+    def match_whole(self, matcher, image0: np.ndarray, image1: np.ndarray):
+        """The whole-image matches GAM and the support screen use: both images at
+        ``conf["global_size"]``, in full-image pixels."""
+        return match_global(matcher, image0, image1, self.conf["global_size"])
+
     def __call__(self, matcher, image0: np.ndarray, image1: np.ndarray, area_pairs: Any,
                  global_matches: GlobalMatches = None,
                  timings: dict[str, float] | None = None) -> FusionResult:
@@ -70,8 +75,7 @@ class AreaFusion:
         area_pairs = [] if area_pairs is None else list(area_pairs)
         if global_matches is None:
             def global_matches():
-                return timed("global_matching", match_global, matcher, image0, image1,
-                             self.conf["global_size"])
+                return timed("global_matching", self.match_whole, matcher, image0, image1)
         global_matches = call_once(global_matches)
         support, passed = None, list(range(len(area_pairs)))
         if area_pairs and self.screens():

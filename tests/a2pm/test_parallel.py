@@ -129,7 +129,7 @@ def test_a_per_image_matcher_extracts_the_two_sides_of_its_pairs_at_once(data_di
 
 def test_dmesa_area_pairs_and_the_whole_image_match_run_at_once(tmp_path, data_dir, two_threads,
                                                                 monkeypatch):
-    import a2pm.pipeline as pipeline_module
+    from a2pm.fusion import AreaFusion
 
     root = data_dir / "rgbd"
     row = json.loads((root / "pairs.jsonl").read_text().splitlines()[0])
@@ -149,8 +149,7 @@ def test_dmesa_area_pairs_and_the_whole_image_match_run_at_once(tmp_path, data_d
         return run
 
     monkeypatch.setattr(am, "match_areas", waiting("areas", am.match_areas))
-    monkeypatch.setattr(pipeline_module, "match_global",
-                        waiting("whole", pipeline_module.match_global))
+    monkeypatch.setattr(AreaFusion, "match_whole", waiting("whole", AreaFusion.match_whole))
     together = pipe.match(a, b)
     assert sorted(seen) == [("areas", "MainThread", 1), ("whole", "a2pm-image1", 1)]
     assert {"area_matching", "global_matching"} <= set(together.timings)
