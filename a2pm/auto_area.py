@@ -13,11 +13,19 @@ Evidence, all of the whole-image match at the point matcher's input size (longer
   ``f_threshold_px`` at ``size``), and their share of ``n_matches``;
 - ``coverage``: the smaller over the two images of the share of ``grid`` x ``grid`` cells
   that hold an inlier (how much of each image the model speaks for);
-- ``mean_confidence``: the matcher's mean score over its matches.
+- ``mean_confidence``: the matcher's mean score over its matches;
+- ``rotation_deg``: with K0 and K1, the angle of the relative rotation of the whole-image
+  match's pose (the pose protocol: E with MAGSAC++ at ``size``); None without intrinsics
+  or without a pose.  Areas pay most between views far apart (wide baselines, object
+  rings), and the inlier figures of such pairs can look as good as a near pair's.
 
 The rule (thresholds fit on half of the dev pose sets' pairs; README, "Defaults"): areas
 run when the inliers are fewer than ``min_inliers``, or their ratio is below
-``min_inlier_ratio``, or they cover less than ``min_coverage`` of an image.
+``min_inlier_ratio``, or, with K, the views are more than ``max_rotation_deg`` apart;
+without K (or with ``max_rotation_deg`` 180) the coverage stands in for the rotation: areas
+when the inliers cover less than ``min_coverage`` of an image.  Fit with the rotation, the
+coverage added nothing (its best threshold there was 0); fit without it, the coverage was
+the second figure the rule needs (README, "area=auto").
 """
 
 from __future__ import annotations
@@ -28,7 +36,7 @@ import numpy as np
 
 from .config import merge_conf
 from .errors import ConfigError
-from .geometry import estimate_fundamental
+from .geometry import estimate_fundamental, estimate_pose, rotation_error_deg, scale_intrinsics
 from .image_io import longer_side_scale
 from .point_matchers import Matches
 
@@ -44,7 +52,9 @@ default_conf: Mapping[str, Any] = {
     "area": "dmesa",            # the area method run when the evidence is weak
     "min_inliers": 0,           # fewer F inliers: areas (0: not looked at; the fit chose 0)
     "min_inlier_ratio": 0.7,    # a smaller inlier share: areas
-    "min_coverage": 0.5,        # less of either image's grid cells holding an inlier: areas
+    "min_coverage": 0.5,        # less of either image's grid cells holding an inlier: areas;
+                                # looked at only where the rotation is not (no K, or 180)
+    "max_rotation_deg": 20.0,   # views further apart (known K only): areas (180: not looked at)
     "f_threshold_px": 1.0,      # F's inlier threshold, pixels at the matcher's input size
     "grid": 8,                  # coverage cells per image side
 }
@@ -64,6 +74,9 @@ def make_auto_conf(conf: Mapping[str, Any] | None) -> Mapping[str, Any]:
         if merged[key] < (1 if key == "grid" else 0):
             raise ConfigError(f"auto_conf.{key} must be {'positive' if key == 'grid' else '>= 0'},"
                               f" got {merged[key]!r}", field=f"auto_conf.{key}")
+    if not 0.0 <= merged["max_rotation_deg"] <= 180.0:
+        raise ConfigError(f"auto_conf.max_rotation_deg must be in 0..180, got "
+                          f"{merged['max_rotation_deg']!r}", field="auto_conf.max_rotation_deg")
     for key in ("min_inlier_ratio", "min_coverage"):
         if not 0.0 <= merged[key] <= 1.0:
             raise ConfigError(f"auto_conf.{key} must be in 0..1, got {merged[key]!r}",
@@ -99,39 +112,57 @@ def _cells(points: np.ndarray, shape, grid: int) -> float:
     return len(np.unique(cy * grid + cx)) / float(grid * grid)
 
 
+def _rotation_deg(p0, p1, K0, K1, s0, s1) -> float | None:
+    """The angle of the pose's rotation from matches at the matcher's size (None: no pose)."""
+    pose = estimate_pose(p0, p1, scale_intrinsics(K0, s0), scale_intrinsics(K1, s1))
+    return None if pose is None else rotation_error_deg(pose.R, np.eye(3))
+
+
 def evidence(matches: Matches, shape0, shape1, size: int,
-             conf: Mapping[str, Any] | None = None) -> dict[str, Any]:
+             conf: Mapping[str, Any] | None = None, K0=None, K1=None) -> dict[str, Any]:
     """The whole-image match's figures (module docstring); ``matches`` in pixels of the
-    images as given (``shape0`` / ``shape1``); ``conf``: from :func:`make_auto_conf`."""
+    images as given (``shape0`` / ``shape1``); ``conf``: from :func:`make_auto_conf`;
+    ``K0`` / ``K1``: the intrinsics of the images as given, or None."""
     conf = default_conf if conf is None else conf
     n = len(matches)
     inliers = np.zeros(n, dtype=bool)
+    rotation = None
     if n >= 8:
         s0, s1 = longer_side_scale(shape0, size), longer_side_scale(shape1, size)
-        _, mask = estimate_fundamental((matches.points0 + 0.5) * s0 - 0.5,
-                                       (matches.points1 + 0.5) * s1 - 0.5,
-                                       conf["f_threshold_px"])
+        p0, p1 = (matches.points0 + 0.5) * s0 - 0.5, (matches.points1 + 0.5) * s1 - 0.5
+        _, mask = estimate_fundamental(p0, p1, conf["f_threshold_px"])
         if mask is not None:
             inliers = np.asarray(mask, dtype=bool)
+        if K0 is not None and K1 is not None:
+            rotation = _rotation_deg(p0, p1, K0, K1, s0, s1)
     n_in = int(inliers.sum())
     grid = conf["grid"]
     coverage = min(_cells(matches.points0[inliers], shape0, grid),
                    _cells(matches.points1[inliers], shape1, grid))
     return {"n_matches": n, "n_inliers": n_in, "inlier_ratio": n_in / n if n else 0.0,
             "coverage": coverage,
-            "mean_confidence": float(matches.confidence.mean()) if n else 0.0}
+            "mean_confidence": float(matches.confidence.mean()) if n else 0.0,
+            "rotation_deg": rotation}
 
 
 def decide(figures: Mapping[str, Any], conf: Mapping[str, Any]) -> tuple[str, dict[str, Any]]:
     """``(area method to run or "none", auto_reason)``: the figures, the thresholds they
-    were held against and which of them failed (``weak``)."""
+    were held against and which of them asked for areas (``weak``: a figure under its
+    minimum, or ``rotation_deg`` over its maximum; the coverage only where the rotation is
+    not looked at)."""
+    rotation = figures.get("rotation_deg")
+    by_rotation = rotation is not None and conf["max_rotation_deg"] < 180.0
     weak = [name for name, key, value in (
         ("n_inliers", "min_inliers", figures["n_inliers"]),
         ("inlier_ratio", "min_inlier_ratio", figures["inlier_ratio"]),
-        ("coverage", "min_coverage", figures["coverage"])) if value < conf[key]]
+        ("coverage", "min_coverage", None if by_rotation else figures["coverage"]))
+        if value is not None and value < conf[key]]
+    if by_rotation and rotation > conf["max_rotation_deg"]:
+        weak.append("rotation_deg")
     chosen = conf["area"] if weak else "none"
     reason = {"figures": dict(figures),
               "thresholds": {k: conf[k] for k in ("min_inliers", "min_inlier_ratio",
-                                                   "min_coverage", "f_threshold_px", "grid")},
+                                                   "min_coverage", "max_rotation_deg",
+                                                   "f_threshold_px", "grid")},
               "weak": weak, "area_used": chosen}
     return chosen, reason

@@ -345,7 +345,7 @@ class Pipeline:
         if options.area == "auto":
             with timer("auto"):
                 area_used, reason = decide(evidence(matches, image0.shape, image1.shape,
-                                                    options.size, options.auto_conf),
+                                                    options.size, options.auto_conf, K0, K1),
                                            options.auto_conf)
             if area_used != "none":  # the areas pay here: segment now, not before
                 am = self._part("area", area_used, area_conf)

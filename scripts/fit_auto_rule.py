@@ -2,10 +2,13 @@
 
 Offline: for every pair, the plain run's evidence (``evidence`` of the per-pair records of
 ``a2pm eval --area none``) and the pose errors of the plain and the DMESA runs; a rule
-"areas when n_inliers < a or inlier_ratio < b or coverage < c or mean_confidence < d"
-picks DMESA's error where it fires, plain's elsewhere.  The thresholds are chosen on the
-even-indexed pairs of every set (the highest mean AUC@10 over sets and matchers; ties: the
-fewest pairs with areas), and reported on the odd ones and on all.  One rule for every set.
+"areas when n_inliers < a or inlier_ratio < b or coverage < c or mean_confidence < d or
+rotation_deg > e" picks DMESA's error where it fires, plain's elsewhere.  The thresholds are
+chosen on the even-indexed pairs of every set and reported on the odd ones and on all.  One
+rule for every set.  ``--objective target`` (the default) ranks rules by issue 28's targets on
+the fit half: first the worst (set, matcher) cell's shortfall against "auto >= the better of
+plain and DMESA - 1 point" (0 when every cell meets it), then the mean AUC@10 over sets and
+matchers, then the fewest pairs with areas; ``--objective mean`` by the mean alone.
 
     python scripts/fit_auto_rule.py --evidence /tmp/autofit --runs docs/runs [--rule JSON]
 
@@ -30,9 +33,11 @@ MATCHERS = ("aliked_lightglue", "xfeat_lighterglue")
 GRID = {"min_inliers": [0, 25, 50, 75, 100, 125, 150, 200, 250, 300, 400, 500],
         "min_inlier_ratio": [0.0, 0.3, 0.4, 0.5, 0.55, 0.6, 0.65, 0.7, 0.75, 0.8],
         "min_coverage": [0.0, 0.1, 0.2, 0.25, 0.3, 0.35, 0.4, 0.45, 0.5, 0.6],
-        "min_mean_confidence": [0.0, 0.2, 0.3, 0.4, 0.5, 0.6]}
+        "min_mean_confidence": [0.0, 0.2, 0.3, 0.4, 0.5, 0.6],
+        "max_rotation_deg": [10, 15, 20, 25, 30, 35, 40, 50, 180]}
 FIGURE = {"min_inliers": "n_inliers", "min_inlier_ratio": "inlier_ratio",
-          "min_coverage": "coverage", "min_mean_confidence": "mean_confidence"}
+          "min_coverage": "coverage", "min_mean_confidence": "mean_confidence",
+          "max_rotation_deg": "rotation_deg"}
 
 
 def _figures(evidence: Path, runs: Path, s: str, m: str):
@@ -64,14 +69,24 @@ def load(evidence: Path, runs: Path) -> dict:
         assert ids == [p["id"] for p in plain] == [p["id"] for p in dmesa], (s, m)
         err = lambda rows: np.array([np.inf if r["err_pose"] is None else r["err_pose"]
                                      for r in rows])
-        out[s, m] = {"figures": {k: np.array([f[name] for f in figures])
+        out[s, m] = {"figures": {k: np.array([np.nan if f.get(name) is None else f[name]
+                                           for f in figures], dtype=float)
                                  for k, name in FIGURE.items()},
                      "none": err(plain), "dmesa": err(dmesa), "source": source}
     return out
 
 
 def fires(data: dict, rule: dict) -> np.ndarray:
-    return np.any([data["figures"][k] < v for k, v in rule.items()], axis=0)
+    """Areas: a figure under its ``min_`` threshold or over its ``max_`` one (an unknown
+    figure, NaN, asks for nothing); as a2pm.auto_area.decide, the coverage only where the
+    rotation is not looked at (unknown, or ``max_rotation_deg`` 180)."""
+    f = data["figures"]
+    by_rotation = np.isfinite(f["max_rotation_deg"]) & (rule.get("max_rotation_deg", 180) < 180)
+    out = [f[k] > v if k.startswith("max_") else f[k] < v
+           for k, v in rule.items() if k != "min_coverage"]
+    if "min_coverage" in rule:
+        out.append(~by_rotation & (f["min_coverage"] < rule["min_coverage"]))
+    return np.any(out, axis=0)
 
 
 def auc10(errors) -> float:
@@ -91,12 +106,18 @@ def score(table: dict, rule: dict, half) -> tuple[float, float, dict]:
     return float(np.mean([r[2] for r in rows.values()])), float(np.mean(ran)), rows
 
 
-def fit(table: dict, keys) -> dict:
+def shortfall(rows: dict) -> float:
+    """The worst cell's distance below "auto >= max(none, dmesa) - 1" (0: all meet it)."""
+    return min(0.0, min(a - (max(n, d) - 1.0) for n, d, a, _ in rows.values()))
+
+
+def fit(table: dict, keys, objective: str = "target") -> dict:
     best = None
     for values in itertools.product(*(GRID[k] for k in keys)):
         rule = dict(zip(keys, values))
-        mean, share, _ = score(table, rule, 0)
-        cand = (round(mean, 6), -share)
+        mean, share, rows = score(table, rule, 0)
+        cand = (round(mean, 6), -share) if objective == "mean" else \
+            (round(shortfall(rows), 6), round(mean, 6), -share)
         if best is None or cand > best[0]:
             best = (cand, rule)
     return best[1]
@@ -150,6 +171,8 @@ def main() -> None:
     ap.add_argument("--evidence", required=True, help="folder of the plain runs with evidence")
     ap.add_argument("--runs", default="docs/runs", help="folder of the DMESA runs")
     ap.add_argument("--rule", help="also report this rule (JSON: threshold key -> value)")
+    ap.add_argument("--objective", choices=("target", "mean"), default="target",
+                    help="how rules are ranked on the fit half (module docstring)")
     args = ap.parse_args()
     table = load(Path(args.evidence), Path(args.runs))
     print(f"{len(table)} (set, matcher) combinations; figures from")
@@ -158,14 +181,18 @@ def main() -> None:
     for keys in (["min_inliers"], ["min_inlier_ratio"], ["min_coverage"],
                  ["min_mean_confidence"], ["min_inliers", "min_inlier_ratio"],
                  ["min_inliers", "min_coverage"], ["min_inlier_ratio", "min_coverage"],
-                 ["min_inliers", "min_inlier_ratio", "min_coverage"]):
-        rule = fit(table, keys)
-        fit_mean, share, _ = score(table, rule, 0)
-        held, hshare, _ = score(table, rule, 1)
-        print(f"{'+'.join(keys):45s} {rule}  fit {fit_mean:.2f} ({share:.2f} areas)  "
-              f"held out {held:.2f} ({hshare:.2f})")
-    keys = ["min_inliers", "min_inlier_ratio", "min_coverage"]
-    report(table, fit(table, keys), "fit now: " + "+".join(keys))
+                 ["min_inliers", "min_inlier_ratio", "min_coverage"], ["max_rotation_deg"],
+                 ["min_inlier_ratio", "max_rotation_deg"],
+                 ["min_inlier_ratio", "min_coverage", "max_rotation_deg"],
+                 ["min_inliers", "min_inlier_ratio", "min_coverage", "max_rotation_deg"]):
+        rule = fit(table, keys, args.objective)
+        fit_mean, share, rows = score(table, rule, 0)
+        held, hshare, hrows = score(table, rule, 1)
+        print(f"{'+'.join(keys):60s} {rule}  fit {fit_mean:.2f} ({share:.2f} areas, worst "
+              f"{shortfall(rows):+.2f})  held out {held:.2f} ({hshare:.2f}, worst "
+              f"{shortfall(hrows):+.2f})")
+    keys = ["min_inliers", "min_inlier_ratio", "min_coverage", "max_rotation_deg"]
+    report(table, fit(table, keys, args.objective), "fit now: " + "+".join(keys))
     if args.rule:
         report(table, json.loads(args.rule), "the given rule")
     real_runs(table, Path(args.runs))

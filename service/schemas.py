@@ -87,8 +87,8 @@ class MatchOptions(BaseModel):
 
     auto_conf: dict[str, Any] | None = Field(
         None, description="area 'auto' only: the rule's settings over its defaults (area: "
-        "dmesa or mesa, min_inliers, min_inlier_ratio, min_coverage, f_threshold_px, grid; "
-        "a2pm/auto_area.py)")
+        "dmesa or mesa, min_inliers, min_inlier_ratio, min_coverage, max_rotation_deg (looked "
+        "at only with K0 and K1), f_threshold_px, grid; a2pm/auto_area.py)")
     timeout_s: float | None = Field(None, gt=0, le=3600, description="this request's deadline (s, "
                                     "queue wait included; 504 past it), at most the service's")
 

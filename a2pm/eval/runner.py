@@ -102,10 +102,11 @@ def evaluate_set(evalset: EvalSet, matcher: PointMatcher, size: int = 640, area:
     if area != "none":
         segmenter = get_segmenter(pipeline.conf["segmenter"], segmenter_conf, pipeline.device)
 
-    def run(image0, image1):
+    def run(image0, image1, pair):
         if area == "none":
             return match_whole(matcher, image0, image1, size)
-        return pipeline.match(image0, image1, area=area, matcher=matcher.name, size=size,
+        K = {"K0": pair.K0, "K1": pair.K1} if area == "auto" else {}  # the rule's rotation
+        return pipeline.match(image0, image1, area=area, matcher=matcher.name, size=size, **K,
                               matcher_conf=dict(matcher.conf), area_conf=area_conf,
                               segmenter_conf=segmenter_conf,
                               **({"auto_conf": auto_conf} if area == "auto" else {}))
@@ -117,7 +118,7 @@ def evaluate_set(evalset: EvalSet, matcher: PointMatcher, size: int = 640, area:
     for pair in bar:
         image0, image1 = _load(pair, "image0"), _load(pair, "image1")
         if not warmed:  # model loading is not part of the method's time
-            run(image0, image1)
+            run(image0, image1, pair)
             warmed = True
         if area not in ("none", "auto"):  # per-image products (segmentation, descriptor
             # maps) are cached before the clock starts, as for a service that saw the
@@ -125,7 +126,7 @@ def evaluate_set(evalset: EvalSet, matcher: PointMatcher, size: int = 640, area:
             for image in (image0, image1):
                 pipeline.prepare(image, area, area_conf, segmenter_conf=segmenter_conf)
         t0 = time.perf_counter()
-        result = run(image0, image1)
+        result = run(image0, image1, pair)
         seconds = time.perf_counter() - t0
         matches = result if area == "none" else result.matches
         s0, s1 = longer_side_scale(image0.shape, size), longer_side_scale(image1.shape, size)
@@ -134,7 +135,8 @@ def evaluate_set(evalset: EvalSet, matcher: PointMatcher, size: int = 640, area:
         row.update(pair_metrics(pair, matches, s0, s1, image0.shape[1::-1], depth0,
                                 estimator, estimator_threshold))
         if area == "none":
-            row["evidence"] = evidence(matches, image0.shape, image1.shape, size, auto)
+            row["evidence"] = evidence(matches, image0.shape, image1.shape, size, auto,
+                                       pair.K0, pair.K1)
         elif area == "auto":
             row["area_used"], row["auto_reason"] = result.area_used, result.auto_reason
         if area != "none" and result.area_used != "none":

@@ -68,9 +68,12 @@ def test_a_weak_pair_runs_dmesa_on_the_same_whole_image_match(tmp_path, weak):
     reason = result.auto_reason
     keys = {"n_inliers": "min_inliers", "inlier_ratio": "min_inlier_ratio",
             "coverage": "min_coverage"}
-    assert reason["weak"], reason  # a figure below its threshold made the rule run the areas
+    assert reason["weak"], reason  # a figure past its threshold made the rule run the areas
     for name in reason["weak"]:
-        assert reason["figures"][name] < reason["thresholds"][keys[name]]
+        if name == "rotation_deg":
+            assert reason["figures"][name] > reason["thresholds"]["max_rotation_deg"]
+        else:
+            assert reason["figures"][name] < reason["thresholds"][keys[name]]
     assert result.cache_hits == {"segmentation0": False, "segmentation1": False}
     assert len(_segmenters(pipeline)) == 1 and result.n_area_pairs > 0
     assert {"segmentation", "area_matching", "fusion"} <= set(result.timings)
@@ -99,6 +102,8 @@ def test_the_rule_settings_and_mesa(tmp_path, strong):
     ({"min_inlier_ratio": 1.5}, "auto_conf.min_inlier_ratio"),
     ({"min_inliers": "many"}, "auto_conf.min_inliers"),
     ({"grid": 0}, "auto_conf.grid"),
+    ({"max_rotation_deg": 200}, "auto_conf.max_rotation_deg"),
+    ({"max_rotation_deg": "wide"}, "auto_conf.max_rotation_deg"),
 ])
 def test_bad_rule_settings_name_the_field(conf, field):
     with pytest.raises(ConfigError) as info:
@@ -129,7 +134,43 @@ def test_evidence_and_decide_on_known_figures():
     few = evidence(m.select(np.arange(5)), (480, 640, 3), (480, 640, 3), 640, conf)
     assert few["n_inliers"] == 0 and few["coverage"] == 0.0
     chosen, reason = decide(few, conf)
-    # the fitted rule looks at the ratio and the coverage (min_inliers 0: not looked at)
+    # without K the fitted rule looks at the ratio and the coverage (min_inliers 0: not
+    # looked at); with a rotation it looks at the rotation instead of the coverage
+    assert fig["rotation_deg"] is None and few["rotation_deg"] is None  # no K given
     assert chosen == "dmesa" and set(reason["weak"]) == {"inlier_ratio", "coverage"}
+    near, far = dict(few, rotation_deg=5.0), dict(few, rotation_deg=45.0)
+    assert decide(near, conf)[1]["weak"] == ["inlier_ratio"]
+    assert decide(far, conf)[1]["weak"] == ["inlier_ratio", "rotation_deg"]
+    off = make_auto_conf({"max_rotation_deg": 180})  # the rotation off: the coverage again
+    assert set(decide(far, off)[1]["weak"]) == {"inlier_ratio", "coverage"}
     chosen, reason = decide(few, make_auto_conf({"min_inliers": 50}))
     assert chosen == "dmesa" and "n_inliers" in reason["weak"]
+
+
+@pytest.fixture(scope="module")
+def wide(data_dir):  # Strecha fountain, views 0 and 4: 36 deg apart, a strong whole-image match
+    return _pair(data_dir, "strecha", "fountain-P11_0_4")
+
+
+def test_views_far_apart_run_the_areas_only_with_intrinsics(tmp_path, wide):
+    """The rotation figure: the whole-image pose's angle (near the truth's), looked at only
+    with K0 and K1; a wide baseline whose inlier figures pass runs DMESA for its angle."""
+    from a2pm.geometry import rotation_error_deg
+    a, b, row = wide
+    truth = rotation_error_deg(np.asarray(row["T_0to1"])[:3, :3], np.eye(3))
+    matches = match_whole(get_matcher(MATCHER), a, b, 640)
+    conf = make_auto_conf(None)
+    with_k = evidence(matches, a.shape, b.shape, 640, conf, row["K0"], row["K1"])
+    assert abs(with_k["rotation_deg"] - truth) < 2.0, (with_k["rotation_deg"], truth)
+    assert with_k["inlier_ratio"] >= conf["min_inlier_ratio"]  # the inliers alone: no areas
+    chosen, reason = decide(with_k, conf)
+    assert chosen == "dmesa" and reason["weak"] == ["rotation_deg"]
+    without = evidence(matches, a.shape, b.shape, 640, conf)
+    assert without["rotation_deg"] is None and decide(without, conf)[0] == "none"
+    assert decide(with_k, make_auto_conf({"max_rotation_deg": 180}))[0] == "none"
+    # through the pipeline: the same figures, so the same choice
+    result = Pipeline(cache=Cache(tmp_path)).match(a, b, area="auto", matcher=MATCHER,
+                                                   K0=row["K0"], K1=row["K1"])
+    assert result.area_used == "dmesa" and result.auto_reason["weak"] == ["rotation_deg"]
+    assert result.auto_reason["thresholds"]["max_rotation_deg"] == conf["max_rotation_deg"]
+    assert result.n_area_pairs > 0

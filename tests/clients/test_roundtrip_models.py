@@ -88,7 +88,8 @@ def test_auto_through_the_client(server, row, data_dir):
         assert "auto" in c.info()["area_methods"]
         forced = c.match(root / row["image0"], root / row["image1"], area="auto",
                          auto_conf={"min_inliers": 100000, "min_inlier_ratio": 0.0,
-                                    "min_coverage": 0.0}, K0=row["K0"], K1=row["K1"])
+                                    "min_coverage": 0.0, "max_rotation_deg": 180.0},
+                         K0=row["K0"], K1=row["K1"])
         assert forced.settings["area"] == "auto" and forced.area_used == "dmesa"
         assert forced.auto_reason["weak"] == ["n_inliers"] and forced.areas
         assert forced.auto_reason["thresholds"]["min_inliers"] == 100000
