@@ -47,12 +47,16 @@ def bench_match(data: str, matcher: str = "xfeat_star", area: str = "dmesa", siz
                 cold: bool = False, crop_keypoints="default") -> dict:
     """Plain against A2PM, warm, in one process.  ``crop_keypoints``: the fusion's crop
     keypoints (``"default"``: its default; None: the whole budget); for a LightGlue matcher
-    whose crops get fewer, A2PM with the whole crop budget is timed too (``whole_budget_*``)."""
+    whose crops get fewer, A2PM with the whole crop budget is timed too (``whole_budget_*``).
+    Pairs with intrinsics are pose requests for plain and A2PM alike (``area="auto"`` reads
+    the whole-image pose's rotation from them)."""
     from ..fusion import default_conf as fusion_defaults
     from ..pipeline import Pipeline, match_whole
 
     pairs = [p for s in find_sets(data) for p in s.pairs][:limit]
     images = [(_load(p, "image0"), _load(p, "image1")) for p in pairs]
+    intrinsics = {id(a): {} if p.K0 is None else {"K0": p.K0, "K1": p.K1}
+                  for p, (a, _) in zip(pairs, images)}
     pm = get_matcher(matcher, device=device)
     # a real cache in a scratch folder: warm requests are served from its memory LRU
     scratch = tempfile.TemporaryDirectory(prefix="a2pm-bench-")
@@ -68,11 +72,12 @@ def bench_match(data: str, matcher: str = "xfeat_star", area: str = "dmesa", siz
 
     def a2pm(a, b):
         return pipeline.match(a, b, area=area, matcher=matcher, size=size, fusion_conf=fusion_conf,
-                              area_conf=area_conf)
+                              area_conf=area_conf, **intrinsics[id(a)])
 
     def a2pm_whole_budget(a, b):
         return pipeline.match(a, b, area=area, matcher=matcher, size=size, area_conf=area_conf,
-                              fusion_conf={**fusion_conf, "crop_keypoints": None})
+                              fusion_conf={**fusion_conf, "crop_keypoints": None},
+                              **intrinsics[id(a)])
 
     for a, b in images:  # warm: models, caches
         match_whole(pm, a, b, size)
@@ -87,7 +92,7 @@ def bench_match(data: str, matcher: str = "xfeat_star", area: str = "dmesa", siz
             match_whole(pm, a, b, size)
             bare.append(time.perf_counter() - t0)
             t0 = time.perf_counter()
-            pipeline.match(a, b, area="none", matcher=matcher, size=size)
+            pipeline.match(a, b, area="none", matcher=matcher, size=size, **intrinsics[id(a)])
             plain.append(time.perf_counter() - t0)
             t0 = time.perf_counter()
             r = a2pm(a, b)
@@ -109,7 +114,7 @@ def bench_match(data: str, matcher: str = "xfeat_star", area: str = "dmesa", siz
     extra = _mesa_against_dmesa(pipeline, images, repeats, mesa_conf) if area == "mesa" else {}
     stats = pipeline.cache.stats()
     if cold:
-        extra.update(_cold(pipeline, images, repeats, matcher, size, a2pm))
+        extra.update(_cold(pipeline, images, repeats, matcher, size, a2pm, intrinsics))
     pipeline.cache.close()
     scratch.cleanup()
     return {"plain_seconds_per_pair": p, "a2pm_seconds_per_pair": f, "ratio": f / p,
@@ -124,7 +129,8 @@ def bench_match(data: str, matcher: str = "xfeat_star", area: str = "dmesa", siz
             "crop_keypoints": crop_kp, "cache": stats, **extra_whole, **extra}
 
 
-def _cold(pipeline, images, repeats: int, matcher: str, size: int, a2pm) -> dict:
+def _cold(pipeline, images, repeats: int, matcher: str, size: int, a2pm,
+          intrinsics: dict) -> dict:
     """Each pair as never seen: the cache emptied before each timed call (models loaded)."""
     plain, full = [], []
     stages: dict[str, list[float]] = defaultdict(list)
@@ -132,7 +138,7 @@ def _cold(pipeline, images, repeats: int, matcher: str, size: int, a2pm) -> dict
         for a, b in images:
             pipeline.cache.clear()
             t0 = time.perf_counter()
-            pipeline.match(a, b, area="none", matcher=matcher, size=size)
+            pipeline.match(a, b, area="none", matcher=matcher, size=size, **intrinsics[id(a)])
             plain.append(time.perf_counter() - t0)
             pipeline.cache.clear()
             t0 = time.perf_counter()
