@@ -243,7 +243,7 @@ def register(commands, bench) -> None:
                        help="each image with its N nearest by the retrieval descriptor")
     p.add_argument("--mapping", action="append", type=_setting, metavar="KEY=VALUE",
                    help="a setting of a2pm.sfm.reconstruction (repeatable), e.g. "
-                        "mapper.init_min_tri_angle=8")
+                        "method=global (pycolmap's global mapper) or mapper.init_min_tri_angle=8")
     p.add_argument("--retrieval-clusters", type=int, metavar="N", help="VLAD codewords")
     p.add_argument("--work", metavar="DIR", help="keep the matching here (resumable)")
     p.add_argument("--overwrite", action="store_true")

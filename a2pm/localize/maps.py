@@ -310,8 +310,8 @@ def build(images: str | os.PathLike, out: str | os.PathLike,
             pair_kw["exhaustive"] = True
         done = match_pairs(sfm_conf, src, work / "sfm", cameras=cameras_file, progress=progress,
                            pipeline=pipeline, **pair_kw)
-        models = reconstruction.incremental_mapping(sfm_conf["mapping"], work / "sfm", src,
-                                                    known_intrinsics=cams is not None)
+        models = reconstruction.map_database(sfm_conf["mapping"], work / "sfm", src,
+                                             known_intrinsics=cams is not None)
         if not models:
             raise A2PMError(f"no reconstruction: no image of {images} was registered "
                             f"({done['verified_pairs']} of {done['n_pairs']} pairs verified)")

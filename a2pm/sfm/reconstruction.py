@@ -1,4 +1,4 @@
-"""Step 5: incremental mapping with pycolmap, the model, ``summary.json``.
+"""Step 5: mapping with pycolmap (incremental, or global: GLOMAP), the model, ``summary.json``.
 
 The largest model COLMAP builds is written (COLMAP binary) to ``OUT_DIR/model``.
 With ground-truth poses (``cameras.jsonl`` giving R and t), the registered
@@ -24,26 +24,51 @@ from ..errors import ConfigError
 from ..geometry import rotation_error_deg
 from ._io import TMP_PREFIX, Camera, atomic_path, atomic_write_text
 
-__all__ = ["default_conf", "main", "incremental_mapping", "umeyama", "summarize",
-           "SUMMARY_KEYS"]
+__all__ = ["default_conf", "main", "map_database", "incremental_mapping", "global_mapping",
+           "umeyama", "summarize", "SUMMARY_KEYS", "METHODS", "GLOBAL_OPTIONS"]
 
 log = logging.getLogger(__name__)
 
 SUMMARY_KEYS = ("n_images", "n_registered", "n_points3d", "mean_reprojection_error_px",
                 "mean_track_length", "n_pairs", "seconds")
 
+METHODS = ("incremental", "global")
+
 default_conf = {
+    # "incremental": COLMAP's incremental mapper; "global": pycolmap's global mapper (GLOMAP:
+    # rotation averaging over the verified pairs, global positioning, bundle adjustment),
+    # with GLOBAL_OPTIONS.  Measured on temple-ring (docs/localization.md), the same
+    # databases: its 8 even views (45-79 deg steps, ~3-view tracks), incremental 7 views
+    # registered, 8-142 deg off after the similarity fit, global all 8, 0.1-1.3 % of the
+    # extent and 0.3-2.0 deg; its 16 views, incremental 0.1-0.5 % / 0.1-0.7 deg, global
+    # 0.1-0.4 % / 0.1-0.5 deg.  Choice: incremental stays the default (the Strecha maps and
+    # figures are built with it; global was not measured there)
+    "method": "incremental",
     # choice: COLMAP's 10 would drop the small sets a test or a backend may send; 3 views
     # are the fewest that make a model worth aligning
     "min_model_size": 3,
-    "min_num_matches": 15,   # COLMAP default: inlier matches for a pair to count
+    # inlier matches for a pair to count; None: the method's, COLMAP's 15 for incremental,
+    # GLOBAL_OPTIONS' for global
+    "min_num_matches": None,
     "refine_intrinsics": None,  # None: only when --cameras does not give K (COLMAP refines f, k)
     "random_seed": 0,        # choice: the same database gives the same model
     "num_threads": -1,       # COLMAP default: every core
-    # pycolmap.IncrementalPipelineOptions overrides by attribute path, e.g.
-    # {"mapper.init_min_tri_angle": 8}; choice: none, COLMAP's defaults
+    # pycolmap.IncrementalPipelineOptions (global: GlobalPipelineOptions) overrides by
+    # attribute path, e.g. {"mapper.init_min_tri_angle": 8}; choice: none, COLMAP's defaults
     "options": {},
 }
+
+
+#: a2pm's settings of the global mapper (paths into pycolmap's GlobalPipelineOptions), under
+#: ``options``; choice, measured on temple-ring (docs/localization.md): at GLOMAP's own 15
+#: matches and 1 deg its 16 views come out 1.8-47 % of the extent and 11-69 deg off (its 27
+#: pairs of 15-29 inliers are all wrong, 32-176 deg), at 30 matches and 0.25 deg 0.1-0.4 %
+#: / 0.1-0.5 deg; its 8 even views 0.6-7.8 % / 1.2-11.6 deg at 1 deg (view 0003 off),
+#: 0.1-1.3 % / 0.3-2.0 deg at 0.25 deg.  1 deg is 26 px at that camera's focal length
+#: (1520 px), 0.25 deg 6.6 px
+GLOBAL_OPTIONS = {"min_num_matches": 30, "mapper.max_angular_reproj_error_deg": 0.25}
+
+INCREMENTAL_MIN_NUM_MATCHES = 15  # COLMAP's default
 
 
 def umeyama(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
@@ -109,7 +134,7 @@ def _set_option(options, path: str, value) -> None:
         setattr(target, leaf, value)
     except (AttributeError, TypeError) as exc:
         raise ConfigError(f"mapping option {path!r}={value!r}: not a setting of pycolmap's "
-                          f"IncrementalPipelineOptions ({exc})", field="mapping") from None
+                          f"{type(options).__name__} ({exc})", field="mapping") from None
 
 
 def main(conf: Mapping | None, out_dir: str | os.PathLike, images_dir: str | os.PathLike,
@@ -117,7 +142,7 @@ def main(conf: Mapping | None, out_dir: str | os.PathLike, images_dir: str | os.
     """Map ``OUT_DIR/database.db``; write the largest model to ``OUT_DIR/model``.  Returns
     that :class:`pycolmap.Reconstruction`, or None when nothing was registered."""
     out_dir = Path(out_dir)
-    models = incremental_mapping(conf, out_dir, images_dir, known_intrinsics)
+    models = map_database(conf, out_dir, images_dir, known_intrinsics)
     best = models[0] if models else None
     if best is None:
         if (out_dir / "model").is_dir():  # an earlier run's: not this database's model
@@ -129,10 +154,81 @@ def main(conf: Mapping | None, out_dir: str | os.PathLike, images_dir: str | os.
     return best
 
 
+def map_database(conf: Mapping | None, out_dir: str | os.PathLike,
+                 images_dir: str | os.PathLike, known_intrinsics: bool) -> list:
+    """Map ``OUT_DIR/database.db`` with ``conf["method"]``: every model built (disconnected
+    scenes make several) with an image registered, largest first; nothing is written."""
+    conf = merge_conf(default_conf, conf, owner="sfm reconstruction")
+    if conf["method"] not in METHODS:
+        raise ConfigError(f"mapping method must be one of {', '.join(METHODS)}, got "
+                          f"{conf['method']!r}", field="mapping")
+    run = global_mapping if conf["method"] == "global" else incremental_mapping
+    return run(conf, out_dir, images_dir, known_intrinsics)
+
+
+def _largest_first(models) -> list:
+    # sorted() is stable: of equal sizes the first COLMAP made comes first (max() took it)
+    return sorted((r for r in models.values() if r.num_reg_images() > 0),
+                  key=lambda r: -r.num_reg_images())
+
+
+def _without_panoramic(pycolmap, database: Path, copy: Path) -> Path:
+    """``database`` copied to ``copy`` with its PANORAMIC pairs (no baseline, see
+    :mod:`a2pm.sfm.colmap`) set DEGENERATE, so that the global mapper leaves them out.
+    Why: given temple-ring's one such pair (one camera twice) it places the 8 even views
+    0.5-2.4 deg off (median 1.9), without it 0.3-2.0 deg (median 0.6); COLMAP's incremental
+    mapper takes the pair's matches for tracks (it registers the second image from the first
+    one's points; measured: the same models with and without the label) and is given the
+    database as written."""
+    shutil.copyfile(database, copy)
+    conf = pycolmap.TwoViewGeometryConfiguration
+    db = pycolmap.Database.open(str(copy))
+    try:
+        for pair_id, tvg in zip(*db.read_two_view_geometries()):
+            if tvg.config == conf.PANORAMIC:
+                tvg.config = conf.DEGENERATE
+                db.update_two_view_geometry(*pycolmap.pair_id_to_image_pair(pair_id), tvg)
+    finally:
+        db.close()
+    return copy
+
+
+def global_mapping(conf: Mapping | None, out_dir: str | os.PathLike,
+                   images_dir: str | os.PathLike, known_intrinsics: bool) -> list:
+    """As :func:`incremental_mapping`, with pycolmap's global mapper (GLOMAP); ``options``
+    are paths into pycolmap's ``GlobalPipelineOptions``."""
+    import pycolmap
+
+    conf = merge_conf(default_conf, conf, owner="sfm reconstruction")
+    out_dir = Path(out_dir)
+    pycolmap.logging.minloglevel = 0 if log.isEnabledFor(logging.INFO) else 2
+    refine = (not known_intrinsics) if conf["refine_intrinsics"] is None else conf["refine_intrinsics"]
+    options = pycolmap.GlobalPipelineOptions()
+    for path, value in GLOBAL_OPTIONS.items():
+        _set_option(options, path, value)
+    options.min_model_size = conf["min_model_size"]
+    if conf["min_num_matches"] is not None:
+        options.min_num_matches = conf["min_num_matches"]
+    options.num_threads = conf["num_threads"]
+    options.random_seed = conf["random_seed"]
+    ba = options.mapper.bundle_adjustment
+    ba.refine_focal_length = refine
+    ba.refine_extra_params = refine
+    ba.refine_principal_point = False
+    for path, value in dict(conf["options"]).items():
+        _set_option(options, path, value)
+    with tempfile.TemporaryDirectory(prefix=TMP_PREFIX + "mapping.", dir=out_dir) as scratch:
+        database = _without_panoramic(pycolmap, out_dir / "database.db",
+                                      Path(scratch) / "database.db")
+        models = pycolmap.global_mapping(database, Path(images_dir), Path(scratch), options)
+    return _largest_first(models)
+
+
 def incremental_mapping(conf: Mapping | None, out_dir: str | os.PathLike,
                         images_dir: str | os.PathLike, known_intrinsics: bool) -> list:
-    """Map ``OUT_DIR/database.db``: every model COLMAP builds (disconnected scenes make
-    several) with an image registered, largest first; nothing is written."""
+    """Map ``OUT_DIR/database.db`` with COLMAP's incremental mapper: every model it builds
+    (disconnected scenes make several) with an image registered, largest first; nothing
+    is written."""
     import pycolmap
 
     conf = merge_conf(default_conf, conf, owner="sfm reconstruction")
@@ -142,7 +238,8 @@ def incremental_mapping(conf: Mapping | None, out_dir: str | os.PathLike,
     refine = (not known_intrinsics) if conf["refine_intrinsics"] is None else conf["refine_intrinsics"]
     options = pycolmap.IncrementalPipelineOptions()
     options.min_model_size = conf["min_model_size"]
-    options.min_num_matches = conf["min_num_matches"]
+    options.min_num_matches = (INCREMENTAL_MIN_NUM_MATCHES if conf["min_num_matches"] is None
+                               else conf["min_num_matches"])
     options.num_threads = conf["num_threads"]
     options.random_seed = conf["random_seed"]
     options.ba_refine_focal_length = refine
@@ -154,9 +251,7 @@ def incremental_mapping(conf: Mapping | None, out_dir: str | os.PathLike,
     with tempfile.TemporaryDirectory(prefix=TMP_PREFIX + "mapping.", dir=out_dir) as scratch:
         models = pycolmap.incremental_mapping(out_dir / "database.db", Path(images_dir),
                                               Path(scratch), options)
-    # sorted() is stable: of equal sizes the first COLMAP made comes first (max() took it)
-    return sorted((r for r in models.values() if r.num_reg_images() > 0),
-                  key=lambda r: -r.num_reg_images())
+    return _largest_first(models)
 
 
 def write_summary(out_dir: Path, summary: dict) -> None:

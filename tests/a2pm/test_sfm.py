@@ -171,6 +171,10 @@ def test_five_image_reconstruction_registers_all(fountain, pipeline, tmp_path):
     assert summary["position_error_median"] < 0.02 * extent
     # (5 neighbouring cameras on an arc align less well in rotation than all 11: 0.05 deg)
     assert summary["rotation_error_median_deg"] < 2.0
+    # the global mapper on the same database registers every image too
+    from a2pm.sfm.reconstruction import map_database
+    models = map_database({"method": "global"}, tmp_path / "out", fountain / "images", True)
+    assert len(models) == 1 and models[0].num_reg_images() == 5
     # the per-image features: 5 images extracted once (by this test or the chain's), 10 pairs
     pm = pipeline._part("matcher", "xfeat_lighterglue", CONF["matcher_conf"])
     assert pm.feature_stats["extractions"] <= 5 and pm.feature_stats["hits"] >= 20 - 5
@@ -306,6 +310,41 @@ def test_unknown_preset_and_setting():
     assert resolve_conf(None)["matcher"] == "aliked_lightglue"
     conf = resolve_conf("dmesa-xfeat", size=640)
     assert (conf["area"], conf["matcher"], conf["size"]) == ("dmesa", "xfeat_lighterglue", 640)
+
+
+def test_pair_without_baseline_is_panoramic():
+    """An E pair that its rotation alone explains (one camera twice) is written PANORAMIC, with
+    no translation; a pair with a baseline stays CALIBRATED (COLMAP's 4 px, ratio 0.8)."""
+    from a2pm.sfm._io import PairRecord
+    from a2pm.sfm.colmap import _two_view_geometry
+    rng = np.random.default_rng(0)
+    K = np.array([[800.0, 0, 320], [0, 800, 240], [0, 0, 1]])
+    X = np.c_[rng.uniform(-1, 1, (200, 2)), rng.uniform(4, 6, 200)]
+    R, _ = cv2.Rodrigues(np.array([0.0, 0.1, 0.02]))
+
+    def project(t):
+        x = (K @ (X @ R.T + t).T).T
+        return x[:, :2] / x[:, 2:]
+
+    p0 = (K @ X.T).T
+    p0 = p0[:, :2] / p0[:, 2:]
+    conf = pycolmap.TwoViewGeometryConfiguration
+    for t, expected in ((np.zeros(3), conf.PANORAMIC),
+                        (np.array([1.0, 0, 0]), conf.CALIBRATED)):
+        t_unit = t / np.linalg.norm(t) if t.any() else np.array([0.0, 0, 1])  # E's arbitrary t
+        rec = PairRecord("a", "b", p0, project(t), np.ones(len(X)), np.ones(len(X), bool), "E",
+                         F=np.eye(3), E=np.eye(3), R=R, t=t_unit)
+        tvg = _two_view_geometry(pycolmap, rec, np.c_[np.arange(len(X)), np.arange(len(X))],
+                                 K, K)
+        assert tvg.config == expected
+        if expected == conf.PANORAMIC:
+            assert np.allclose(tvg.cam2_from_cam1.translation, 0)
+
+
+def test_unknown_mapping_method():
+    from a2pm.sfm.reconstruction import map_database
+    with pytest.raises(ConfigError, match="mapping method"):
+        map_database({"method": "hierarchical"}, ".", ".", True)
 
 
 def test_rotated_points_map_back_to_their_pixels():
