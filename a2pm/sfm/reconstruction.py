@@ -193,6 +193,33 @@ def _without_panoramic(pycolmap, database: Path, copy: Path) -> Path:
     return copy
 
 
+def _mapper_options(pycolmap, conf: Mapping, method: str, known_intrinsics: bool):
+    """pycolmap's options of ``method`` from ``conf``: GLOBAL_OPTIONS (global) or COLMAP's 15
+    matches a pair (incremental) unless ``conf`` says otherwise, ``options`` applied last."""
+    refine = (not known_intrinsics) if conf["refine_intrinsics"] is None else conf["refine_intrinsics"]
+    if method == "global":
+        options = pycolmap.GlobalPipelineOptions()
+        for path, value in GLOBAL_OPTIONS.items():
+            _set_option(options, path, value)
+        ba = options.mapper.bundle_adjustment
+        ba.refine_focal_length = ba.refine_extra_params = refine
+        ba.refine_principal_point = False
+    else:
+        options = pycolmap.IncrementalPipelineOptions()
+        options.min_num_matches = INCREMENTAL_MIN_NUM_MATCHES
+        options.ba_refine_focal_length = options.ba_refine_extra_params = refine
+        options.ba_refine_principal_point = False
+        options.extract_colors = False
+    options.min_model_size = conf["min_model_size"]
+    if conf["min_num_matches"] is not None:
+        options.min_num_matches = conf["min_num_matches"]
+    options.num_threads = conf["num_threads"]
+    options.random_seed = conf["random_seed"]
+    for path, value in dict(conf["options"]).items():
+        _set_option(options, path, value)
+    return options
+
+
 def global_mapping(conf: Mapping | None, out_dir: str | os.PathLike,
                    images_dir: str | os.PathLike, known_intrinsics: bool) -> list:
     """As :func:`incremental_mapping`, with pycolmap's global mapper (GLOMAP); ``options``
@@ -202,21 +229,7 @@ def global_mapping(conf: Mapping | None, out_dir: str | os.PathLike,
     conf = merge_conf(default_conf, conf, owner="sfm reconstruction")
     out_dir = Path(out_dir)
     pycolmap.logging.minloglevel = 0 if log.isEnabledFor(logging.INFO) else 2
-    refine = (not known_intrinsics) if conf["refine_intrinsics"] is None else conf["refine_intrinsics"]
-    options = pycolmap.GlobalPipelineOptions()
-    for path, value in GLOBAL_OPTIONS.items():
-        _set_option(options, path, value)
-    options.min_model_size = conf["min_model_size"]
-    if conf["min_num_matches"] is not None:
-        options.min_num_matches = conf["min_num_matches"]
-    options.num_threads = conf["num_threads"]
-    options.random_seed = conf["random_seed"]
-    ba = options.mapper.bundle_adjustment
-    ba.refine_focal_length = refine
-    ba.refine_extra_params = refine
-    ba.refine_principal_point = False
-    for path, value in dict(conf["options"]).items():
-        _set_option(options, path, value)
+    options = _mapper_options(pycolmap, conf, "global", known_intrinsics)
     with tempfile.TemporaryDirectory(prefix=TMP_PREFIX + "mapping.", dir=out_dir) as scratch:
         database = _without_panoramic(pycolmap, out_dir / "database.db",
                                       Path(scratch) / "database.db")
@@ -235,19 +248,7 @@ def incremental_mapping(conf: Mapping | None, out_dir: str | os.PathLike,
     out_dir = Path(out_dir)
     # COLMAP logs every step to stderr; keep its errors only unless we log progress (-v)
     pycolmap.logging.minloglevel = 0 if log.isEnabledFor(logging.INFO) else 2
-    refine = (not known_intrinsics) if conf["refine_intrinsics"] is None else conf["refine_intrinsics"]
-    options = pycolmap.IncrementalPipelineOptions()
-    options.min_model_size = conf["min_model_size"]
-    options.min_num_matches = (INCREMENTAL_MIN_NUM_MATCHES if conf["min_num_matches"] is None
-                               else conf["min_num_matches"])
-    options.num_threads = conf["num_threads"]
-    options.random_seed = conf["random_seed"]
-    options.ba_refine_focal_length = refine
-    options.ba_refine_extra_params = refine
-    options.ba_refine_principal_point = False
-    options.extract_colors = False
-    for path, value in dict(conf["options"]).items():
-        _set_option(options, path, value)
+    options = _mapper_options(pycolmap, conf, "incremental", known_intrinsics)
     with tempfile.TemporaryDirectory(prefix=TMP_PREFIX + "mapping.", dir=out_dir) as scratch:
         models = pycolmap.incremental_mapping(out_dir / "database.db", Path(images_dir),
                                               Path(scratch), options)
