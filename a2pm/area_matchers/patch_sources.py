@@ -28,8 +28,15 @@ plain (area none)  -           -         indoor 65.05, rgbd 78.15             rg
 
 ALIKED's patches make fewer, surer proposals (indoor 4.2 against 6.6 a pair after the
 screen, 30 % of pairs fall back to the whole images against 17.5 %) that cover less of
-the images (ACR 8.1 against 13.5 %): indoor AUC@10 drops below plain's, so the default
-stays XFeat's.  The runs: docs/runs/*__dmesa__640__patch-*.json.
+the images (ACR 8.1 against 13.5 %): indoor AUC@10 drops below plain's with
+XFeat+LighterGlue.  With ALIKED+LightGlue as the point matcher, ``aliked_lightglue`` on
+every dev pose set (``a2pm eval --area dmesa --area-conf '{"patch_features":
+"aliked_lightglue"}'``, the 8x8 segmenter; XFeat's patches in brackets): indoor 67.86
+(66.44; plain 68.31; raw precision 0.906 against 0.549), kitti00 73.07 (72.35), rgbd 90.12
+(88.11), strecha 98.45 (98.26), temple 81.23 (85.08): mean 82.15 against 82.05, at 1.4-2.3x
+DMESA's seconds a pair (both runs under load: not quiet figures), and 3.9 points lost on the
+object ring, where areas pay most.  So the
+default stays XFeat's.  The runs: docs/runs/*__dmesa__640__patch-*.json.
 
 Both take the images gray (the channel mean, repeated to three channels for ALIKED):
 crops and maps are cut from the one gray image, as for XFeat.
