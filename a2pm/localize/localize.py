@@ -84,6 +84,13 @@ default_conf = {
     # Herz-Jesus view 13, a black image 0)
     "min_inliers": 30,
     "seed": 0,              # choice: RANSAC seeded, the same query gives the same pose
+    # the query and each database image are also matched turned together by each of these
+    # angles (None: the map's own ``rotations``, [0] for most maps): a map built with
+    # rotations holds, for an image turned in its pair matching, keypoints detected on its
+    # turned copy, which an upright match never finds again within radius_px.  Measured on
+    # temple-ring (docs/localization.md): its rolled queries 0012, 0014, 0016 match 0013 and
+    # 0015 upright with 710-1225 matches and 0 correspondences
+    "rotations": None,
     "focal_prior": 1.2,     # COLMAP's prior focal length, x the longer side (inferred K)
 }
 
@@ -215,6 +222,10 @@ class Localizer:
                 if conf["matcher"] == s["matcher"] else {}
         if conf["size"] is None:
             conf["size"] = int(s["size"])
+        if conf["rotations"] is None:
+            conf["rotations"] = list(s.get("rotations") or [0])
+        from ..sfm.match import check_rotations
+        conf["rotations"] = list(check_rotations(conf["rotations"], 1))
         if not isinstance(conf["matcher_conf"], Mapping):
             raise ConfigError("matcher_conf must be a mapping", field="matcher_conf")
         # area, matcher, size (32..4096) and matcher_conf's keys, as a2pm sfm checks them
@@ -349,18 +360,42 @@ class Localizer:
             if c["covisibility"]:
                 names = widen(names, self.map.covisibility(), c["covisibility"])
             scores = dict(ranked)
-        results = {}
+        results, matches = {}, {}
         with timer("matching"):
             for name in names:
-                results[name] = self.pipeline.match(img, self.map.image(name), area=c["area"],
-                                                    matcher=c["matcher"], size=c["size"],
-                                                    matcher_conf=c["matcher_conf"] or None,
-                                                    max_matches=c["max_matches"])
+                results[name], matches[name] = self._match(img, self.map.image(name))
         out = {"shape": img.shape, "K": K, "source": source, "names": names,
                "retrieved": [{"name": n, "score": scores.get(n)} for n in names],
-               "matches": {n: r.matches for n, r in results.items()}, "timer": timer,
-               "t0": t_all}
+               "matches": matches, "timer": timer, "t0": t_all}
         return {**out, "results": results, "image": img} if keep else out
+
+    def _match(self, query: np.ndarray, db: np.ndarray):
+        """The upright match's :class:`~a2pm.pipeline.MatchResult` and the matches to lift to
+        3D: the upright ones and, for each other angle of ``rotations``, those of the query
+        and the database image turned together, put back into each image's own pixels."""
+        import dataclasses
+
+        from ..point_matchers.base import Matches
+        from ..sfm.match import rotate_image, unrotate_points
+        c = self.conf
+        options = dict(area=c["area"], matcher=c["matcher"], size=c["size"],
+                       matcher_conf=c["matcher_conf"] or None, max_matches=c["max_matches"])
+        upright = self.pipeline.match(query, db, **options)
+        parts = [upright.matches]
+        for angle in c["rotations"]:
+            if angle == 0:
+                continue
+            m = self.pipeline.match(rotate_image(query, angle), rotate_image(db, angle),
+                                    **options).matches
+            (h0, w0), (h1, w1) = query.shape[:2], db.shape[:2]
+            parts.append(dataclasses.replace(
+                m, points0=unrotate_points(m.points0, angle, w0, h0),
+                points1=unrotate_points(m.points1, angle, w1, h1)))
+        if len(parts) == 1:
+            return upright, upright.matches
+        return upright, Matches(np.concatenate([p.points0 for p in parts]),
+                                np.concatenate([p.points1 for p in parts]),
+                                np.concatenate([p.confidence for p in parts]))
 
     def _answer(self, q: dict, radius_px: float | None = None,
                 max_error_px: float | None = None) -> dict:

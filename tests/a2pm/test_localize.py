@@ -157,6 +157,32 @@ def test_localize_held_back_images(localizer, the_map, images, truth):
     assert np.median(rot) <= ROTATION_BOUND_DEG, rot
 
 
+def test_turned_matching_adds_to_the_upright_matches(localizer, the_map, pipeline, images,
+                                                    truth):
+    """``rotations``: the query and each database image also matched turned together, the
+    matches put back into the images' own pixels (they fit the upright matches' epipolar
+    geometry); by default the map's own rotations (this map was built upright: [0]).  The
+    pose stays within the bounds; an angle not a multiple of 90 is refused."""
+    from a2pm.geometry import estimate_fundamental, sampson_distance
+    from a2pm.image_io import read_image
+    assert localizer.conf["rotations"] == [0]
+    turned = Localizer(the_map, {**LOC, "rotations": [0, 180]}, pipeline=pipeline)
+    name = "0003.jpg"
+    upright, both = turned._match(read_image(images / name), the_map.image("0002.jpg"))
+    n = len(upright.matches)
+    assert len(both) > n + 200  # the turned pair's matches come after the upright ones
+    F, _ = estimate_fundamental(upright.matches.points0, upright.matches.points1, 1.0)
+    back = both.select(np.arange(n, len(both)))
+    assert np.median(sampson_distance(F, back.points0, back.points1)) < 1.0
+    r = turned.localize(images / name, K=truth[name].K)
+    assert r["localized"], r["reason"]
+    p, a = errors(the_map, r, truth[name], truth)
+    assert p <= POSITION_BOUND_M and a <= ROTATION_BOUND_DEG, (p, a)
+    with pytest.raises(ConfigError) as info:
+        Localizer(the_map, {**LOC, "rotations": [0, 45]}, pipeline=pipeline)
+    assert info.value.field == "rotations"
+
+
 def test_warm_map_recomputes_nothing(localizer, images, truth):
     pm = localizer.matcher
     before = pm.feature_stats["extractions"]
