@@ -257,12 +257,14 @@ class Localizer:
     def _warm_key(self) -> tuple:
         c = self.conf
         return (id(self.pipeline.cache), c["matcher"],
-                repr(sorted(dict(self.matcher.conf).items())), c["size"], c["area"])
+                repr(sorted(dict(self.matcher.conf).items())), c["size"], c["area"],
+                tuple(c["rotations"]))
 
     def warm(self, progress: bool = False) -> dict:
         """Put every database image's products for this localizer's settings into the cache:
         ``{"images", "from_map", "computed", "cached", "seconds"}``."""
         from ..image_io import resize_longer
+        from ..sfm.match import rotate_image
         t0 = time.perf_counter()
         out = {"images": len(self.map.names), "from_map": 0, "computed": 0, "cached": 0}
         if self._warm_key() in self.map.warmed:
@@ -289,6 +291,9 @@ class Localizer:
                     else:
                         pm.prepare(small)
                         out["computed"] += 1
+                for angle in self.conf["rotations"]:  # the turned copies: computed here too
+                    if angle:
+                        pm.prepare(resize_longer(rotate_image(image, angle), self.conf["size"])[0])
             if self.conf["area"] != "none":
                 self.pipeline.graph(image)  # segmentation and area graph, cached
                 self.pipeline.area_matcher(self.conf["area"]).prepare(image)
