@@ -119,10 +119,13 @@ def _rotation_deg(p0, p1, K0, K1, s0, s1) -> float | None:
 
 
 def evidence(matches: Matches, shape0, shape1, size: int,
-             conf: Mapping[str, Any] | None = None, K0=None, K1=None) -> dict[str, Any]:
+             conf: Mapping[str, Any] | None = None, K0=None, K1=None,
+             pose=None) -> dict[str, Any]:
     """The whole-image match's figures (module docstring); ``matches`` in pixels of the
     images as given (``shape0`` / ``shape1``); ``conf``: from :func:`make_auto_conf`;
-    ``K0`` / ``K1``: the intrinsics of the images as given, or None."""
+    ``K0`` / ``K1``: the intrinsics of the images as given, or None; ``pose``: that match's
+    :class:`~a2pm.geometry.Pose` when the caller has estimated it already (the pipeline,
+    whose answer it is when the areas are skipped), else estimated here from K0 and K1."""
     conf = default_conf if conf is None else conf
     n = len(matches)
     inliers = np.zeros(n, dtype=bool)
@@ -133,7 +136,9 @@ def evidence(matches: Matches, shape0, shape1, size: int,
         _, mask = estimate_fundamental(p0, p1, conf["f_threshold_px"])
         if mask is not None:
             inliers = np.asarray(mask, dtype=bool)
-        if K0 is not None and K1 is not None:
+        if pose is not None:
+            rotation = rotation_error_deg(pose.R, np.eye(3))
+        elif K0 is not None and K1 is not None:
             rotation = _rotation_deg(p0, p1, K0, K1, s0, s1)
     n_in = int(inliers.sum())
     grid = conf["grid"]

@@ -342,11 +342,17 @@ class Pipeline:
             with timer("point_matching"):
                 matches = match_whole(pm, image0, image1, options.size)
             matched = _PairMatches(matches)
+        whole_pose = None  # auto with K: the whole-image match's pose, the answer's if no areas
         if options.area == "auto":
+            if K0 is not None:
+                with timer("pose"):
+                    whole_pose = pose_at_size(matches, image0.shape, image1.shape, K0, K1,
+                                              options.size, options.estimator,
+                                              options.estimator_threshold)
             with timer("auto"):
                 area_used, reason = decide(evidence(matches, image0.shape, image1.shape,
-                                                    options.size, options.auto_conf, K0, K1),
-                                           options.auto_conf)
+                                                    options.size, options.auto_conf, K0, K1,
+                                                    pose=whole_pose), options.auto_conf)
             if area_used != "none":  # the areas pay here: segment now, not before
                 am = self._part("area", area_used, area_conf)
                 later = _Timer()
@@ -365,9 +371,12 @@ class Pipeline:
             matched = self._match_by_areas(pm, am, image0, image1, graphs, options.size,
                                            fusion_conf, timer)
         matches = matched.matches.top(options.max_matches)
-        with timer("pose"):
-            pose, F, F_inliers = _pose_or_fundamental(matches, image0.shape, image1.shape,
-                                                      K0, K1, options)
+        if whole_pose is not None and area_used == "none" and len(matches) == len(matched.matches):
+            pose, F, F_inliers = whole_pose, None, None  # the same matches: estimated above
+        else:
+            with timer("pose"):
+                pose, F, F_inliers = _pose_or_fundamental(matches, image0.shape, image1.shape,
+                                                          K0, K1, options)
         return MatchResult(matches=matches, areas=matched.areas, pose=pose, F=F,
                            F_inliers=None if F is None else np.asarray(F_inliers, dtype=bool),
                            fallback_used=matched.fallback_used,
