@@ -371,7 +371,7 @@ class Pipeline:
             matched = self._match_by_areas(pm, am, image0, image1, graphs, options.size,
                                            fusion_conf, timer)
         matches = matched.matches.top(options.max_matches)
-        if whole_pose is not None and area_used == "none" and len(matches) == len(matched.matches):
+        if whole_pose is not None and area_used == "none" and matches is matched.matches:
             pose, F, F_inliers = whole_pose, None, None  # the same matches: estimated above
         else:
             with timer("pose"):
