@@ -70,6 +70,9 @@ def bench_match(data: str, matcher: str = "xfeat_star", area: str = "dmesa", siz
     mesa_conf = {} if mesa_similarity is None else {"similarity": mesa_similarity}
     area_conf = mesa_conf if area == "mesa" else None
 
+    def plain_match(a, b):
+        return pipeline.match(a, b, area="none", matcher=matcher, size=size, **intrinsics[id(a)])
+
     def a2pm(a, b):
         return pipeline.match(a, b, area=area, matcher=matcher, size=size, fusion_conf=fusion_conf,
                               area_conf=area_conf, **intrinsics[id(a)])
@@ -92,7 +95,7 @@ def bench_match(data: str, matcher: str = "xfeat_star", area: str = "dmesa", siz
             match_whole(pm, a, b, size)
             bare.append(time.perf_counter() - t0)
             t0 = time.perf_counter()
-            pipeline.match(a, b, area="none", matcher=matcher, size=size, **intrinsics[id(a)])
+            plain_match(a, b)
             plain.append(time.perf_counter() - t0)
             t0 = time.perf_counter()
             r = a2pm(a, b)
@@ -114,7 +117,7 @@ def bench_match(data: str, matcher: str = "xfeat_star", area: str = "dmesa", siz
     extra = _mesa_against_dmesa(pipeline, images, repeats, mesa_conf) if area == "mesa" else {}
     stats = pipeline.cache.stats()
     if cold:
-        extra.update(_cold(pipeline, images, repeats, matcher, size, a2pm, intrinsics))
+        extra.update(_cold(pipeline, images, repeats, plain_match, a2pm))
     pipeline.cache.close()
     scratch.cleanup()
     return {"plain_seconds_per_pair": p, "a2pm_seconds_per_pair": f, "ratio": f / p,
@@ -129,8 +132,7 @@ def bench_match(data: str, matcher: str = "xfeat_star", area: str = "dmesa", siz
             "crop_keypoints": crop_kp, "cache": stats, **extra_whole, **extra}
 
 
-def _cold(pipeline, images, repeats: int, matcher: str, size: int, a2pm,
-          intrinsics: dict) -> dict:
+def _cold(pipeline, images, repeats: int, plain_match, a2pm) -> dict:
     """Each pair as never seen: the cache emptied before each timed call (models loaded)."""
     plain, full = [], []
     stages: dict[str, list[float]] = defaultdict(list)
@@ -138,7 +140,7 @@ def _cold(pipeline, images, repeats: int, matcher: str, size: int, a2pm,
         for a, b in images:
             pipeline.cache.clear()
             t0 = time.perf_counter()
-            pipeline.match(a, b, area="none", matcher=matcher, size=size, **intrinsics[id(a)])
+            plain_match(a, b)
             plain.append(time.perf_counter() - t0)
             pipeline.cache.clear()
             t0 = time.perf_counter()
