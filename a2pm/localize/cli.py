@@ -34,29 +34,13 @@ def _sfm_overrides(args) -> dict:
 
 def _map_conf(args) -> dict:
     conf = {"preset": args.preset, "sfm": _sfm_overrides(args)}
-    if getattr(args, "mapping", None):
-        from ..sfm.reconstruction import default_conf as known
-        mapping: dict = {}
-        for key, value in args.mapping:  # a2pm's own settings, else pycolmap's option paths
-            if key in known:
-                mapping[key] = value
-            else:
-                mapping.setdefault("options", {})[key] = value
+    from ..sfm.cli import mapping_conf
+    mapping = mapping_conf(getattr(args, "mapping", None))
+    if mapping:
         conf["sfm"]["mapping"] = mapping
     if args.retrieval_clusters is not None:
         conf["retrieval"] = {"n_clusters": args.retrieval_clusters}
     return conf
-
-
-def _setting(text: str):
-    import argparse
-    if "=" not in text:
-        raise argparse.ArgumentTypeError(f"expected KEY=VALUE, got {text!r}")
-    key, value = text.split("=", 1)
-    try:
-        return key.strip(), json.loads(value)
-    except ValueError:
-        return key.strip(), value
 
 
 def _build(args) -> int:
@@ -241,9 +225,8 @@ def register(commands, bench) -> None:
     which.add_argument("--sequential", type=int, metavar="N")
     which.add_argument("--retrieval-pairs", type=int, metavar="N",
                        help="each image with its N nearest by the retrieval descriptor")
-    p.add_argument("--mapping", action="append", type=_setting, metavar="KEY=VALUE",
-                   help="a setting of a2pm.sfm.reconstruction (repeatable), e.g. "
-                        "method=global (pycolmap's global mapper) or mapper.init_min_tri_angle=8")
+    from ..sfm.cli import mapping_flag
+    mapping_flag(p)
     p.add_argument("--retrieval-clusters", type=int, metavar="N", help="VLAD codewords")
     p.add_argument("--work", metavar="DIR", help="keep the matching here (resumable)")
     p.add_argument("--overwrite", action="store_true")

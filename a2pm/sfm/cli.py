@@ -6,7 +6,7 @@ import json
 
 from ..errors import InputError
 
-__all__ = ["register", "pair_flags"]
+__all__ = ["register", "pair_flags", "mapping_flag", "mapping_conf"]
 
 
 def pair_flags(p) -> None:
@@ -18,6 +18,39 @@ def pair_flags(p) -> None:
     p.add_argument("--rotations", metavar="A,A,...",
                    help="in-plane turns (deg) of a pair's second image to try when upright "
                         "matching fails, e.g. 0,180 (default 0: upright only)")
+
+
+def _setting(text: str):
+    import argparse
+    if "=" not in text:
+        raise argparse.ArgumentTypeError(f"expected KEY=VALUE, got {text!r}")
+    key, value = text.split("=", 1)
+    try:
+        return key.strip(), json.loads(value)
+    except ValueError:
+        return key.strip(), value
+
+
+def mapping_flag(p) -> None:
+    """``--mapping KEY=VALUE`` (a2pm sfm, a2pm map build)."""
+    p.add_argument("--mapping", action="append", type=_setting, metavar="KEY=VALUE",
+                   help="a setting of a2pm.sfm.reconstruction (repeatable), e.g. "
+                        "method=global (pycolmap's global mapper) or mapper.init_min_tri_angle=8")
+
+
+def mapping_conf(settings) -> dict | None:
+    """``--mapping``'s (key, value) pairs as a2pm.sfm's ``mapping`` conf: a2pm's own
+    settings by name, anything else a pycolmap option path under ``options``."""
+    if not settings:
+        return None
+    from .reconstruction import default_conf as known
+    mapping: dict = {}
+    for key, value in settings:
+        if key in known:
+            mapping[key] = value
+        else:
+            mapping.setdefault("options", {})[key] = value
+    return mapping
 
 
 def _common(p, defaults) -> None:
@@ -64,7 +97,8 @@ def _kwargs(args) -> dict:
         raise InputError(f"--workers must be at least 1, got {args.workers}", field="workers")
     conf = resolve_conf(args.preset, area=args.area, matcher=args.matcher, size=args.size,
                         grid_px=args.grid_px, rotations=parse_rotations(args.rotations),
-                        estimator=args.estimator, estimator_threshold=args.estimator_threshold)
+                        estimator=args.estimator, estimator_threshold=args.estimator_threshold,
+                        mapping=mapping_conf(getattr(args, "mapping", None)))
     if args.max_keypoints is not None:
         conf = resolve_conf(conf, matcher_conf={**conf["matcher_conf"],
                                                 "max_keypoints": args.max_keypoints})
@@ -99,6 +133,7 @@ def register(commands, bench) -> None:
     p = commands.add_parser("match-pairs", help="match a pair list; COLMAP database and hloc files")
     _common(p, default_conf)
     p.set_defaults(func=_match_pairs)
-    p = commands.add_parser("sfm", help="match-pairs, then pycolmap's incremental mapping")
+    p = commands.add_parser("sfm", help="match-pairs, then pycolmap's mapping")
     _common(p, default_conf)
+    mapping_flag(p)
     p.set_defaults(func=_sfm)

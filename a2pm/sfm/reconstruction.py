@@ -24,7 +24,7 @@ from ..errors import ConfigError
 from ..geometry import rotation_error_deg
 from ._io import TMP_PREFIX, Camera, atomic_path, atomic_write_text
 
-__all__ = ["default_conf", "main", "map_database", "incremental_mapping", "global_mapping",
+__all__ = ["default_conf", "main", "check_conf", "map_database", "incremental_mapping", "global_mapping",
            "umeyama", "summarize", "SUMMARY_KEYS", "METHODS", "GLOBAL_OPTIONS"]
 
 log = logging.getLogger(__name__)
@@ -154,14 +154,24 @@ def main(conf: Mapping | None, out_dir: str | os.PathLike, images_dir: str | os.
     return best
 
 
-def map_database(conf: Mapping | None, out_dir: str | os.PathLike,
-                 images_dir: str | os.PathLike, known_intrinsics: bool) -> list:
-    """Map ``OUT_DIR/database.db`` with ``conf["method"]``: every model built (disconnected
-    scenes make several) with an image registered, largest first; nothing is written."""
+def check_conf(conf: Mapping | None) -> dict:
+    """``conf`` over :data:`default_conf`, checked without mapping anything (the method and
+    every pycolmap option path), so that a bad setting is refused before the matching."""
+    import pycolmap
+
     conf = merge_conf(default_conf, conf, owner="sfm reconstruction")
     if conf["method"] not in METHODS:
         raise ConfigError(f"mapping method must be one of {', '.join(METHODS)}, got "
                           f"{conf['method']!r}", field="mapping")
+    _mapper_options(pycolmap, conf, conf["method"], known_intrinsics=True)
+    return conf
+
+
+def map_database(conf: Mapping | None, out_dir: str | os.PathLike,
+                 images_dir: str | os.PathLike, known_intrinsics: bool) -> list:
+    """Map ``OUT_DIR/database.db`` with ``conf["method"]``: every model built (disconnected
+    scenes make several) with an image registered, largest first; nothing is written."""
+    conf = check_conf(conf)
     run = global_mapping if conf["method"] == "global" else incremental_mapping
     return run(conf, out_dir, images_dir, known_intrinsics)
 

@@ -89,7 +89,9 @@ def resolve_conf(conf: str | Mapping | None = None, **overrides) -> Mapping[str,
         conf = presets[conf]
     merged = {k: dict(v) if isinstance(v, Mapping) else v for k, v in (conf or {}).items()}
     merged.update({k: v for k, v in overrides.items() if v is not None})
-    return merge_conf(default_conf, merged, owner="sfm")
+    out = merge_conf(default_conf, merged, owner="sfm")
+    reconstruction.check_conf(out["mapping"])  # before any matching
+    return out
 
 
 def _prepare(conf, images, out, cameras, pairs, exhaustive, sequential, overwrite):

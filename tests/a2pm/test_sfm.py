@@ -341,10 +341,24 @@ def test_pair_without_baseline_is_panoramic():
             assert np.allclose(tvg.cam2_from_cam1.translation, 0)
 
 
-def test_unknown_mapping_method():
+def test_unknown_mapping_method(fountain, tmp_path, capsys):
+    """A bad mapping setting is refused before any matching: the library, and ``a2pm sfm
+    --mapping`` in one line with exit status 2 and nothing written."""
+    from a2pm.sfm import resolve_conf
     from a2pm.sfm.reconstruction import map_database
     with pytest.raises(ConfigError, match="mapping method"):
         map_database({"method": "hierarchical"}, ".", ".", True)
+    with pytest.raises(ConfigError, match="mapper.nope"):
+        resolve_conf(None, mapping={"options": {"mapper.nope": 1}})
+    assert resolve_conf(None, mapping={"method": "global"})["mapping"]["method"] == "global"
+    out = tmp_path / "out"
+    for flag, expect in (("method=hierarchical", "mapping method"),
+                         ("mapper.nope=1", "mapper.nope")):
+        assert cli(["sfm", "--images", str(fountain / "images"), "--out", str(out),
+                    "--mapping", flag, "--no-progress"]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and expect in err[0], err
+        assert not out.exists()
 
 
 def test_rotated_points_map_back_to_their_pixels():
