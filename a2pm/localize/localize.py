@@ -79,17 +79,24 @@ default_conf = {
     # hloc's 12 px (localize_sfm), kept: 4 / 8 / 12 / 16 px give the same errors on every
     # dev set (the inliers are 95-99 % of the correspondences)
     "max_error_px": 12.0,
-    # COLMAP's abs_pose_min_num_inliers (30), kept: dev queries get 500-1500 inliers, images
-    # of other places 0-13 (measured against the fountain map: a temple view 6, a
-    # Herz-Jesus view 13, a black image 0)
-    "min_inliers": 30,
+    # choice, measured (docs/localization.md, every localized query of docs/runs/localize/
+    # on a right map): right poses have 133-1500 inliers (temple-ring 133-509, Strecha
+    # 500-1500), wrong ones 31 (temple-ring's 0014 twice: its rolled neighbour 0003 matched
+    # only turned together, or not retrieved at k=2), images of other places 0-13 (against the fountain map: a temple view 6, a
+    # Herz-Jesus view 13, a black image 0); COLMAP's abs_pose_min_num_inliers (30) let the
+    # 31 through, 50 keeps a margin on both sides
+    "min_inliers": 50,
     "seed": 0,              # choice: RANSAC seeded, the same query gives the same pose
-    # the query and each database image are also matched turned together by each of these
-    # angles (None: the map's own ``rotations``, [0] for most maps): a map built with
-    # rotations holds, for an image turned in its pair matching, keypoints detected on its
-    # turned copy, which an upright match never finds again within radius_px.  Measured on
-    # temple-ring (docs/localization.md): its rolled queries 0012, 0014, 0016 match 0013 and
-    # 0015 upright with 710-1225 matches and 0 correspondences
+    # in-plane angles (None: the map's own ``rotations``, [0] for most maps): a database
+    # image whose upright match lifts fewer correspondences than min_inliers is matched
+    # with the query turned together (a map built with rotations holds, for an image
+    # turned in its pair matching, keypoints detected on its turned copy, which an upright
+    # match never finds again within radius_px), then turned against each other (a query
+    # rolled against it); see _match.  Measured on temple-ring (docs/localization.md):
+    # upright only, its rolled queries 0012, 0014, 0016 match 0013 and 0015 with 710-1225
+    # matches and 0 correspondences; turned together only, query 0014 (rolled against its
+    # neighbour 0003) gets 0 correspondences from 0003 and is localized wrong; with the
+    # turns against each other, 158 pose inliers through 0003 and right (1.0 %, 1.6 deg)
     "rotations": None,
     "focal_prior": 1.2,     # COLMAP's prior focal length, x the longer side (inferred K)
 }
@@ -368,39 +375,61 @@ class Localizer:
         results, matches = {}, {}
         with timer("matching"):
             for name in names:
-                results[name], matches[name] = self._match(img, self.map.image(name))
+                results[name], matches[name] = self._match(img, name)
         out = {"shape": img.shape, "K": K, "source": source, "names": names,
                "retrieved": [{"name": n, "score": scores.get(n)} for n in names],
                "matches": matches, "timer": timer, "t0": t_all}
         return {**out, "results": results, "image": img} if keep else out
 
-    def _match(self, query: np.ndarray, db: np.ndarray):
-        """The upright match's :class:`~a2pm.pipeline.MatchResult` and the matches to lift to
-        3D: the upright ones and, for each other angle of ``rotations``, those of the query
-        and the database image turned together, put back into each image's own pixels."""
+    def _match(self, query: np.ndarray, name: str):
+        """The upright match of the query with database image ``name`` (its
+        :class:`~a2pm.pipeline.MatchResult`) and the matches to lift to 3D.
+
+        With more ``rotations`` than 0 the combinations (query turned by a, database image
+        by b) are matched in stages, each while the matches so far lift fewer 2D-3D
+        correspondences than ``min_inliers`` (the fewest a pose is accepted with): the
+        upright pair, then both turned together (a == b: the database image's keypoints
+        detected on its turned copies), then turned against each other (a != b: a query
+        rolled against the database image).  Every stage's matches are put back into each
+        image's own pixels and kept."""
         import dataclasses
 
         from ..point_matchers.base import Matches
         from ..sfm.match import rotate_image, unrotate_points
         c = self.conf
+        db = self.map.image(name)
         options = dict(area=c["area"], matcher=c["matcher"], size=c["size"],
                        matcher_conf=c["matcher_conf"] or None, max_matches=c["max_matches"])
         upright = self.pipeline.match(query, db, **options)
         parts = [upright.matches]
-        for angle in c["rotations"]:
-            if angle == 0:
-                continue
-            m = self.pipeline.match(rotate_image(query, angle), rotate_image(db, angle),
-                                    **options).matches
-            (h0, w0), (h1, w1) = query.shape[:2], db.shape[:2]
-            parts.append(dataclasses.replace(
-                m, points0=unrotate_points(m.points0, angle, w0, h0),
-                points1=unrotate_points(m.points1, angle, w1, h1)))
+        (h0, w0), (h1, w1) = query.shape[:2], db.shape[:2]
+        angles = c["rotations"]
+        stages = ([(a, a) for a in angles if a], [(a, b) for a in angles for b in angles if a != b])
+        for stage in stages:
+            if sum(self._lifted(name, m) for m in parts) >= c["min_inliers"]:
+                break
+            for a, b in stage:
+                m = self.pipeline.match(rotate_image(query, a), rotate_image(db, b),
+                                        **options).matches
+                parts.append(dataclasses.replace(
+                    m, points0=unrotate_points(m.points0, a, w0, h0),
+                    points1=unrotate_points(m.points1, b, w1, h1)))
         if len(parts) == 1:
             return upright, upright.matches
         return upright, Matches(np.concatenate([p.points0 for p in parts]),
                                 np.concatenate([p.points1 for p in parts]),
                                 np.concatenate([p.confidence for p in parts]))
+
+    def _lifted(self, name: str, m) -> int:
+        """How many of the matches ``m`` land on a 3D point of database image ``name`` (in
+        the reconstruction where most do)."""
+        best = 0
+        for model in self.map.models_of(name):
+            tree, pids, _ = self.map.landmarks(name, model)
+            if len(pids) and len(m):
+                d, _ = tree.query(m.points1, k=1, distance_upper_bound=self.conf["radius_px"])
+                best = max(best, int(np.isfinite(d).sum()))
+        return best
 
     def _answer(self, q: dict, radius_px: float | None = None,
                 max_error_px: float | None = None) -> dict:

@@ -159,21 +159,27 @@ def test_localize_held_back_images(localizer, the_map, images, truth):
 
 def test_turned_matching_adds_to_the_upright_matches(localizer, the_map, pipeline, images,
                                                     truth):
-    """``rotations``: the query and each database image also matched turned together, the
-    matches put back into the images' own pixels (they fit the upright matches' epipolar
-    geometry); by default the map's own rotations (this map was built upright: [0]).  The
-    pose stays within the bounds; an angle not a multiple of 90 is refused."""
+    """``rotations``: by default the map's own (this map was built upright: [0]).  With [0,
+    180] a database image whose upright match lifts too few correspondences is also matched
+    turned, the matches put back into the images' own pixels (they fit the upright matches'
+    epipolar geometry); one that lifts enough is matched upright only.  The pose stays within
+    the bounds; an angle not a multiple of 90 is refused."""
     from a2pm.geometry import estimate_fundamental, sampson_distance
     from a2pm.image_io import read_image
     assert localizer.conf["rotations"] == [0]
+    query, db = read_image(images / "0003.jpg"), "0002.jpg"
     turned = Localizer(the_map, {**LOC, "rotations": [0, 180]}, pipeline=pipeline)
-    name = "0003.jpg"
-    upright, both = turned._match(read_image(images / name), the_map.image("0002.jpg"))
+    upright, both = turned._match(query, db)
+    assert len(both) == len(upright.matches)  # enough upright: no turned match
     n = len(upright.matches)
-    assert len(both) > n + 200  # the turned pair's matches come after the upright ones
+    every = Localizer(the_map, {**LOC, "rotations": [0, 180], "min_inliers": 100_000},
+                      pipeline=pipeline)
+    _, both = every._match(query, db)
+    assert len(both) > n + 200  # the turned pairs' matches come after the upright ones
     F, _ = estimate_fundamental(upright.matches.points0, upright.matches.points1, 1.0)
     back = both.select(np.arange(n, len(both)))
     assert np.median(sampson_distance(F, back.points0, back.points1)) < 1.0
+    name = "0003.jpg"
     r = turned.localize(images / name, K=truth[name].K)
     assert r["localized"], r["reason"]
     p, a = errors(the_map, r, truth[name], truth)
@@ -181,6 +187,34 @@ def test_turned_matching_adds_to_the_upright_matches(localizer, the_map, pipelin
     with pytest.raises(ConfigError) as info:
         Localizer(the_map, {**LOC, "rotations": [0, 45]}, pipeline=pipeline)
     assert info.value.field == "rotations"
+
+
+def test_a_rolled_query_is_matched_turned_against_the_database(the_map, pipeline, images,
+                                                              truth):
+    """A query rolled 180 deg against every database image (ALIKED+LightGlue is not rotation
+    invariant): upright only it is not localized; with ``rotations`` [0, 180] the query
+    turned back matches the upright database images and its pose is the true camera's,
+    turned 180 deg about its optical axis."""
+    from a2pm.image_io import read_image
+    from a2pm.sfm._io import Camera
+    name = "0003.jpg"
+    image = read_image(images / name)
+    rolled = np.ascontiguousarray(image[::-1, ::-1])
+    cam = truth[name]
+    h, w = image.shape[:2]
+    K = cam.K.copy()
+    K[0, 2], K[1, 2] = w - 1 - K[0, 2], h - 1 - K[1, 2]
+    roll = np.diag([-1.0, -1.0, 1.0])
+    rolled_cam = Camera(w, h, K, roll @ cam.R, roll @ cam.t)
+    upright = Localizer(the_map, {**LOC, "rotations": [0]}, pipeline=pipeline).localize(
+        rolled, K=K)
+    assert not upright["localized"] or upright["inliers"] < 100, upright["inliers"]
+    r = Localizer(the_map, {**LOC, "rotations": [0, 180]}, pipeline=pipeline).localize(
+        rolled, K=K)
+    assert r["localized"], r["reason"]
+    assert r["inliers"] > 300, r["inliers"]
+    p, a = errors(the_map, r, rolled_cam, truth)
+    assert p <= POSITION_BOUND_M and a <= ROTATION_BOUND_DEG, (p, a)
 
 
 def test_warm_map_recomputes_nothing(localizer, images, truth):
