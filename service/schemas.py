@@ -16,6 +16,7 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator
 from a2pm.area_matchers import available_area_matchers
 from a2pm.auto_area import make_auto_conf
 from a2pm.errors import ConfigError
+from a2pm.localize.localize import default_conf as localize_defaults
 from a2pm.point_matchers import available_matchers
 
 __all__ = ["MatchOptions", "MatchResponse", "LocalizeOptions", "LocalizeResponse", "MapOut",
@@ -320,9 +321,11 @@ class LocalizeOptions(BaseModel):
     max_keypoints: int | None = Field(None, ge=16, le=32768,
                                       description="keypoints per image of the point matcher")
     min_inliers: int | None = Field(None, ge=4, le=100000,
-                                    description="inliers needed to answer localized (default 15)")
+                                    description="inliers needed to answer localized "
+                                                f"(default {localize_defaults['min_inliers']})")
     max_error_px: float | None = Field(None, gt=0, le=100,
-                                       description="RANSAC reprojection threshold (px, default 12)")
+                                       description="RANSAC reprojection threshold (px, "
+                                                f"default {localize_defaults['max_error_px']:g})")
     timeout_s: float | None = Field(None, gt=0, le=3600, description="this request's deadline "
                                     "(s, queue wait included; 504 past it), at most the service's")
 
