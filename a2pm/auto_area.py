@@ -36,7 +36,7 @@ import numpy as np
 
 from .config import merge_conf
 from .errors import ConfigError
-from .geometry import estimate_fundamental, estimate_pose, rotation_error_deg, scale_intrinsics
+from .geometry import estimate_fundamental, pose_at_size, rotation_error_deg, scale_points
 from .image_io import longer_side_scale
 from .point_matchers import Matches
 
@@ -112,12 +112,6 @@ def _cells(points: np.ndarray, shape, grid: int) -> float:
     return len(np.unique(cy * grid + cx)) / float(grid * grid)
 
 
-def _rotation_deg(p0, p1, K0, K1, s0, s1) -> float | None:
-    """The angle of the pose's rotation from matches at the matcher's size (None: no pose)."""
-    pose = estimate_pose(p0, p1, scale_intrinsics(K0, s0), scale_intrinsics(K1, s1))
-    return None if pose is None else rotation_error_deg(pose.R, np.eye(3))
-
-
 def evidence(matches: Matches, shape0, shape1, size: int,
              conf: Mapping[str, Any] | None = None, K0=None, K1=None,
              pose=None) -> dict[str, Any]:
@@ -132,14 +126,14 @@ def evidence(matches: Matches, shape0, shape1, size: int,
     rotation = None
     if n >= 8:
         s0, s1 = longer_side_scale(shape0, size), longer_side_scale(shape1, size)
-        p0, p1 = (matches.points0 + 0.5) * s0 - 0.5, (matches.points1 + 0.5) * s1 - 0.5
-        _, mask = estimate_fundamental(p0, p1, conf["f_threshold_px"])
+        _, mask = estimate_fundamental(scale_points(matches.points0, s0),
+                                       scale_points(matches.points1, s1), conf["f_threshold_px"])
         if mask is not None:
             inliers = np.asarray(mask, dtype=bool)
+        if pose is None and K0 is not None and K1 is not None:
+            pose = pose_at_size(matches.points0, matches.points1, shape0, shape1, K0, K1, size)
         if pose is not None:
             rotation = rotation_error_deg(pose.R, np.eye(3))
-        elif K0 is not None and K1 is not None:
-            rotation = _rotation_deg(p0, p1, K0, K1, s0, s1)
     n_in = int(inliers.sum())
     grid = conf["grid"]
     coverage = min(_cells(matches.points0[inliers], shape0, grid),

@@ -16,6 +16,7 @@ import cv2
 import numpy as np
 
 from .errors import ConfigError, InputError
+from .image_io import longer_side_scale
 
 logger = logging.getLogger(__name__)
 
@@ -23,7 +24,8 @@ __all__ = [
     "Pose", "check_intrinsics", "estimate_pose", "estimate_fundamental", "estimate_homography",
     "sampson_distance", "symmetric_epipolar_distance", "fundamental_from_pose",
     "rotation_error_deg", "translation_error_deg", "pose_error_deg", "pose_auc",
-    "scale_intrinsics", "ESTIMATORS", "DEFAULT_THRESHOLDS", "check_estimator",
+    "scale_intrinsics", "scale_points", "pose_at_size", "ESTIMATORS", "DEFAULT_THRESHOLDS",
+    "check_estimator",
 ]
 
 # SPEC.md section 7: MAGSAC++, 0.5 px / mean focal length, confidence 0.99999, 10000 iterations
@@ -127,6 +129,23 @@ def scale_intrinsics(K: np.ndarray, scale) -> np.ndarray:
     # pixel-centre convention: u' + 0.5 = (u + 0.5) * s
     S[0, 2], S[1, 2] = 0.5 * sx - 0.5, 0.5 * sy - 0.5
     return S @ np.asarray(K, dtype=np.float64)
+
+
+def scale_points(points, scale) -> np.ndarray:
+    """Pixel coordinates in the image resized by ``scale = (sx, sy)`` (the pixel-centre
+    convention of :func:`scale_intrinsics`)."""
+    return (np.asarray(points, dtype=np.float64) + 0.5) * np.asarray(scale) - 0.5
+
+
+def pose_at_size(points0, points1, shape0, shape1, K0, K1, size: int,
+                 estimator: str = "opencv", threshold_px: float | None = None) -> "Pose | None":
+    """The pose protocol: matches (pixels of the images of ``shape0`` / ``shape1``) and K
+    brought to the frame whose longer side is ``size``, so that the estimator's threshold is
+    in pixels of the point matcher's resolution."""
+    s0, s1 = longer_side_scale(shape0, size), longer_side_scale(shape1, size)
+    return estimate_pose(scale_points(points0, s0), scale_points(points1, s1),
+                         scale_intrinsics(K0, s0), scale_intrinsics(K1, s1), threshold_px,
+                         estimator=estimator)
 
 
 def _robust(estimate, what: str, fallback: int = cv2.RANSAC):

@@ -30,8 +30,8 @@ from .device import resolve_device
 from .errors import ConfigError
 from .fusion import AreaFusion, FusionResult
 from .geometry import (Pose, check_estimator, check_intrinsics, estimate_fundamental,
-                       estimate_pose, scale_intrinsics)
-from .image_io import check_image, longer_side_scale, resize_longer
+                       pose_at_size)
+from .image_io import check_image, resize_longer
 from .parallel import both, can_run_both
 from .point_matchers import Matches, available_matchers, get_matcher
 from .segmentation import get_segmenter
@@ -346,9 +346,9 @@ class Pipeline:
         if options.area == "auto":
             if K0 is not None:
                 with timer("pose"):
-                    whole_pose = pose_at_size(matches, image0.shape, image1.shape, K0, K1,
-                                              options.size, options.estimator,
-                                              options.estimator_threshold)
+                    whole_pose = pose_at_size(matches.points0, matches.points1, image0.shape,
+                                              image1.shape, K0, K1, options.size,
+                                              options.estimator, options.estimator_threshold)
             with timer("auto"):
                 area_used, reason = decide(evidence(matches, image0.shape, image1.shape,
                                                     options.size, options.auto_conf, K0, K1,
@@ -465,22 +465,12 @@ def match_whole(pm, image0: np.ndarray, image1: np.ndarray, size: int) -> Matche
     return m.transformed(scale0=1 / s0, offset0=0.5 / s0 - 0.5, scale1=1 / s1, offset1=0.5 / s1 - 0.5)
 
 
-def pose_at_size(matches: Matches, shape0, shape1, K0, K1, size: int, estimator: str = "opencv",
-                 threshold_px: float | None = None) -> Pose | None:
-    """The pose protocol: matches and K brought to the frame whose longer side is ``size``,
-    so that the estimator's threshold is in pixels of the point matcher's resolution."""
-    s0, s1 = longer_side_scale(shape0, size), longer_side_scale(shape1, size)
-    p0 = (matches.points0 + 0.5) * s0 - 0.5
-    p1 = (matches.points1 + 0.5) * s1 - 0.5
-    return estimate_pose(p0, p1, scale_intrinsics(K0, s0), scale_intrinsics(K1, s1),
-                         threshold_px, estimator=estimator)
-
-
 def _pose_or_fundamental(matches: Matches, shape0, shape1, K0, K1, options: _MatchOptions):
     """``(pose, None, None)`` when K0 and K1 are given, else ``(None, F, F's inlier mask)``."""
     if K0 is not None:
-        return pose_at_size(matches, shape0, shape1, K0, K1, options.size,
-                            options.estimator, options.estimator_threshold), None, None
+        return pose_at_size(matches.points0, matches.points1, shape0, shape1, K0, K1,
+                            options.size, options.estimator,
+                            options.estimator_threshold), None, None
     F, F_inliers = estimate_fundamental(matches.points0, matches.points1,
                                         options.estimator_threshold, estimator=options.estimator)
     return None, F, F_inliers

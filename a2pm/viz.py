@@ -18,6 +18,7 @@ from typing import Any, Mapping
 import cv2
 import numpy as np
 
+from .geometry import scale_points
 from .image_io import to_gray
 from .segmentation.viz import LEVEL_COLOURS, _dashed_rect
 
@@ -155,8 +156,7 @@ def draw_match(image0: np.ndarray, image1: np.ndarray, result: Any,
     if inliers_only and inliers is not None:
         idx = idx[inliers]
     idx = idx[_thin(len(idx), max_lines)]
-    q0 = (p0[idx] + 0.5) * s - 0.5
-    q1 = (p1[idx] + 0.5) * s - 0.5
+    q0, q1 = scale_points(p0[idx], s), scale_points(p1[idx], s)
     q1[:, 0] += dx
     radius = max(1, thick)
     for j, i in enumerate(idx):

@@ -58,8 +58,8 @@ def test_a_strong_pair_skips_the_areas_and_segments_nothing(tmp_path, strong):
     assert np.array_equal(result.matches.points0, plain.points0)
     assert result.pose is not None and result.settings["area"] == "auto"
     # the pose is the whole-image match's, estimated once (for the rule's rotation too)
-    from a2pm.pipeline import pose_at_size
-    again = pose_at_size(plain, a.shape, b.shape, row["K0"], row["K1"], 640)
+    from a2pm.geometry import pose_at_size
+    again = pose_at_size(plain.points0, plain.points1, a.shape, b.shape, row["K0"], row["K1"], 640)
     assert np.allclose(result.pose.R, again.R, atol=1e-6) and "pose" in result.timings
     assert result.auto_reason["figures"]["rotation_deg"] is not None
     assert result.settings["auto_conf"] == dict(default_conf)

@@ -6,9 +6,10 @@ import pytest
 
 from a2pm.errors import InputError
 from a2pm.geometry import (check_intrinsics, estimate_fundamental, estimate_homography,
-                           estimate_pose, fundamental_from_pose, pose_auc, pose_error_deg,
-                           rotation_error_deg, sampson_distance, scale_intrinsics,
-                           symmetric_epipolar_distance, translation_error_deg)
+                           estimate_pose, fundamental_from_pose, pose_at_size, pose_auc,
+                           pose_error_deg, rotation_error_deg, sampson_distance,
+                           scale_intrinsics, scale_points, symmetric_epipolar_distance,
+                           translation_error_deg)
 
 K = np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]])
 
@@ -126,6 +127,21 @@ def test_scale_intrinsics_matches_resize_of_pixel_centres():
     u = (K @ X)[:2] / X[2]
     us = (Ks @ X)[:2] / X[2]
     assert np.allclose(us, (u + 0.5) * np.array([0.5, 0.25]) - 0.5)
+    assert np.allclose(scale_points(u[None], (0.5, 0.25))[0], us)
+
+
+def test_pose_at_size_is_the_pose_of_the_resized_images():
+    """The matches and K of 1280 x 960 images brought to 640 give the scene's pose, the same
+    as estimate_pose on the points and K of the images resized by half."""
+    R, t = rotation([0, 1, 0.2], 12), np.array([1.0, 0.1, 0.2])
+    p0, p1 = synthetic_scene(R, t)  # K's pixels: 640 x 480 images
+    big0, big1 = scale_points(p0, (2, 2)), scale_points(p1, (2, 2))
+    K_big = scale_intrinsics(K, (2, 2))
+    pose = pose_at_size(big0, big1, (960, 1280), (960, 1280), K_big, K_big, 640)
+    assert pose is not None
+    assert rotation_error_deg(pose.R, R) < 0.05 and translation_error_deg(pose.t, t) < 0.1
+    direct = estimate_pose(p0, p1, K, K)
+    assert rotation_error_deg(pose.R, direct.R) < 0.05
 
 
 def test_a_usac_assertion_falls_back_to_ransac(monkeypatch):
