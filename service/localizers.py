@@ -32,7 +32,7 @@ def localize_conf(options: dict, map_settings: dict) -> dict:
     """The :data:`a2pm.localize.default_conf` overrides of a request's options (None values
     left to the library: the map's matcher, size and matcher settings)."""
     conf = {k: options[k] for k in ("k", "covisibility", "area", "matcher", "size",
-                                    "max_matches", "min_inliers", "max_error_px")
+                                    "max_matches", "min_inliers", "max_error_px", "rotations")
             if options.get(k) is not None}
     if options.get("max_keypoints"):
         matcher = conf.get("matcher") or map_settings.get("matcher")
@@ -90,5 +90,5 @@ def run_localize(pipeline, payload: dict, limit: int = 4) -> dict:
     result["warm"] = warm
     result["settings"] = {k: loc.conf[k] for k in ("k", "covisibility", "area", "matcher",
                                                     "size", "max_matches", "min_inliers",
-                                                    "max_error_px")}
+                                                    "max_error_px", "rotations")}
     return result

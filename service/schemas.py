@@ -308,12 +308,13 @@ class LocalizeOptions(BaseModel):
                                                           "pixels as sent; without it EXIF's focal "
                                                           "length, else estimated with the pose")
     k: int | None = Field(None, ge=1, le=100, description="database images retrieved and matched "
-                                                          "(default 5)")
+                                                          f"(default {localize_defaults['k']})")
     covisibility: int | None = Field(None, ge=0, le=100,
                                      description="more database images, by covisibility with "
-                                                 "the retrieved ones (default 0)")
+                                                 "the retrieved ones "
+                                                 f"(default {localize_defaults['covisibility']})")
     area: AreaName | None = Field(None, description="area method of the query-database matching "
-                                                    "(default 'none')")
+                                                    f"(default '{localize_defaults['area']}')")
     matcher: MatcherName | None = Field(None, description="point matcher; default: the map's")
     size: int | None = Field(None, ge=32, le=4096, description="point-matcher input size (px); "
                                                              "default: the map's")
@@ -326,6 +327,12 @@ class LocalizeOptions(BaseModel):
     max_error_px: float | None = Field(None, gt=0, le=100,
                                        description="RANSAC reprojection threshold (px, "
                                                 f"default {localize_defaults['max_error_px']:g})")
+    rotations: list[int] | None = Field(
+        None, description="in-plane turns (deg, among 0, 90, 180, 270, 0 first): a database "
+                          "image whose upright match lifts too few 2D-3D correspondences is "
+                          "matched with the query turned together, then turned against it (a "
+                          "query rolled against the map); default: the map's own ([0], or "
+                          "[0, 180] for a map built with --rotations 0,180)")
     timeout_s: float | None = Field(None, gt=0, le=3600, description="this request's deadline "
                                     "(s, queue wait included; 504 past it), at most the service's")
 
@@ -333,6 +340,17 @@ class LocalizeOptions(BaseModel):
     @classmethod
     def _k(cls, v):
         return _check_K(v, "K")
+
+    @field_validator("rotations")
+    @classmethod
+    def _rotations(cls, v):
+        if v is None:
+            return None
+        from a2pm.sfm.match import check_rotations
+        try:
+            return list(check_rotations(v, 1))
+        except ConfigError as exc:
+            raise ValueError(str(exc)) from None
 
 
 class CamFromWorld(BaseModel):

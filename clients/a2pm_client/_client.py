@@ -207,7 +207,7 @@ class Client(BaseClient):
         """Localize ``image`` (a path, bytes, an array or an :class:`ImageRef`) in the map
         ``map``; ``K``: its 3x3 intrinsics (else EXIF's, else estimated); ``k``: database
         images retrieved; ``options``: area, matcher, size, max_matches, max_keypoints,
-        min_inliers, max_error_px, covisibility, timeout_s (LocalizeOptions)."""
+        min_inliers, max_error_px, covisibility, rotations, timeout_s (LocalizeOptions)."""
         files, data = self._localize_form(image, map, K, {"k": k, **options})
         return LocalizeResult.from_json(self._request("POST", "/v1/localize", files=files,
                                                       data=data))

@@ -179,9 +179,10 @@ def test_localize_by_image_id(http, uploaded, fountain, truth):
     assert ref.status_code == 200, ref.text
     r = http.post("/v1/localize", data={"map": "fountain", "image_id": ref.json()["id"],
                                         "options": json.dumps({"K": truth["0003.jpg"].K.tolist(),
-                                                               "k": 3})})
+                                                               "k": 3, "rotations": [0, 180]})})
     assert r.status_code == 200 and r.json()["localized"], r.text
     assert r.json()["settings"]["k"] == 3 and len(r.json()["retrieved"]) == 3
+    assert r.json()["settings"]["rotations"] == [0, 180]  # default: the map's own, [0]
 
 
 def test_unrelated_query_answers_not_localized(http, uploaded, data_dir, fountain):
@@ -205,7 +206,9 @@ def test_bad_localize_input(http, uploaded, fountain):
     for options, field in (({"k": 0}, "options.k"), ({"nope": 1}, "options.nope"),
                            ({"K": [[1, 0], [0, 1]]}, "options.K"),
                            ({"matcher": "superglue"}, "options.matcher"),
-                           ({"size": 99999}, "options.size")):
+                           ({"size": 99999}, "options.size"),
+                           ({"rotations": [0, 45]}, "options.rotations"),
+                           ({"rotations": [180]}, "options.rotations")):
         r = _localize(http, fountain, "0001.jpg", **options)
         assert r.status_code == 422 and r.json()["error"]["field"] == field, (options, r.text)
     r = http.post("/v1/localize", data={"map": "fountain"})
