@@ -82,9 +82,9 @@ default_conf = {
     # choice, measured (docs/localization.md, every localized query of docs/runs/localize/
     # on a right map): right poses have 133-1500 inliers (temple-ring 133-509, Strecha
     # 500-1500), wrong ones 31 (temple-ring's 0014 twice: its rolled neighbour 0003 matched
-    # only turned together, or not retrieved at k=2), images of other places 0-13 (against the fountain map: a temple view 6, a
-    # Herz-Jesus view 13, a black image 0); COLMAP's abs_pose_min_num_inliers (30) let the
-    # 31 through, 50 keeps a margin on both sides
+    # only turned together, or not retrieved at k=2), images of other places 0-13 (against
+    # the fountain map: a temple view 6, a Herz-Jesus view 13, a black image 0); COLMAP's
+    # abs_pose_min_num_inliers (30) let the 31 through, 50 keeps a margin on both sides
     "min_inliers": 50,
     "seed": 0,              # choice: RANSAC seeded, the same query gives the same pose
     # in-plane angles (None: the map's own ``rotations``, [0] for most maps): a database
@@ -404,7 +404,8 @@ class Localizer:
         parts = [upright.matches]
         (h0, w0), (h1, w1) = query.shape[:2], db.shape[:2]
         angles = c["rotations"]
-        stages = ([(a, a) for a in angles if a], [(a, b) for a in angles for b in angles if a != b])
+        stages = ([(a, a) for a in angles if a],
+                  [(a, b) for a in angles for b in angles if a != b])
         for stage in stages:
             if sum(self._lifted(name, m) for m in parts) >= c["min_inliers"]:
                 break

@@ -24,8 +24,8 @@ from ..errors import ConfigError
 from ..geometry import rotation_error_deg
 from ._io import TMP_PREFIX, Camera, atomic_path, atomic_write_text
 
-__all__ = ["default_conf", "main", "check_conf", "map_database", "incremental_mapping", "global_mapping",
-           "umeyama", "summarize", "SUMMARY_KEYS", "METHODS", "GLOBAL_OPTIONS"]
+__all__ = ["default_conf", "main", "check_conf", "map_database", "incremental_mapping",
+           "global_mapping", "umeyama", "summarize", "SUMMARY_KEYS", "METHODS", "GLOBAL_OPTIONS"]
 
 log = logging.getLogger(__name__)
 
