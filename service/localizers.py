@@ -28,12 +28,15 @@ class _Loaded:
         self.localizers: OrderedDict[str, object] = OrderedDict()
 
 
+#: the request options passed to the Localizer as they are, and echoed in the answer's settings
+CONF_KEYS = ("k", "covisibility", "area", "matcher", "size", "max_matches", "min_inliers",
+             "max_error_px", "rotations")
+
+
 def localize_conf(options: dict, map_settings: dict) -> dict:
     """The :data:`a2pm.localize.default_conf` overrides of a request's options (None values
     left to the library: the map's matcher, size and matcher settings)."""
-    conf = {k: options[k] for k in ("k", "covisibility", "area", "matcher", "size",
-                                    "max_matches", "min_inliers", "max_error_px", "rotations")
-            if options.get(k) is not None}
+    conf = {k: options[k] for k in CONF_KEYS if options.get(k) is not None}
     if options.get("max_keypoints"):
         matcher = conf.get("matcher") or map_settings.get("matcher")
         base = dict(map_settings.get("matcher_conf") or {}) \
@@ -88,7 +91,5 @@ def run_localize(pipeline, payload: dict, limit: int = 4) -> dict:
     result = loc.localize(payload["image"], K=payload.get("K"), exif=payload.get("exif"))
     result["timings"] = {**result["timings"], "load": round(load_s + warm_s, 4)}
     result["warm"] = warm
-    result["settings"] = {k: loc.conf[k] for k in ("k", "covisibility", "area", "matcher",
-                                                    "size", "max_matches", "min_inliers",
-                                                    "max_error_px", "rotations")}
+    result["settings"] = {k: loc.conf[k] for k in CONF_KEYS}
     return result
