@@ -29,6 +29,8 @@ from .config import merge_conf
 from .device import resolve_device
 from .errors import ConfigError
 from .fusion import AreaFusion, FusionResult
+from .fusion.matching import uses_shared_features
+from .fusion.shared import ImageLevels
 from .geometry import (Pose, check_estimator, check_intrinsics, estimate_fundamental,
                        pose_at_size)
 from .image_io import check_image, resize_longer
@@ -253,11 +255,13 @@ class Pipeline:
                 area_conf: Mapping[str, Any] | None = None, segmenter: str | None = None,
                 segmenter_conf: Mapping[str, Any] | None = None, matcher: str | None = None,
                 size: int | None = None, matcher_conf: Mapping[str, Any] | None = None,
-                timings: dict | None = None) -> dict[str, bool]:
+                timings: dict | None = None,
+                fusion_conf: Mapping[str, Any] | None = None) -> dict[str, bool]:
         """Compute (or find) everything a match with these settings caches per image: its
         segmentation and area graph, the area matcher's per-image products and, for a
         sparse matcher, its whole-image features at ``size`` (default: this pipeline's
-        matcher and size).  Returns which were already cached; ``timings`` (a dict) gets
+        matcher and size) and, where the fusion's crops take shared features
+        (``fusion_conf``'s ``crop_features``), the pyramid levels they take them from.  Returns which were already cached; ``timings`` (a dict) gets
         the seconds per stage."""
         area = self.conf["area"] if area is None else area
         _check_area(area, allow_auto=True)
@@ -265,14 +269,14 @@ class Pipeline:
         image = check_image(image, "image")
         pm = self._part("matcher", matcher or self.conf["matcher"], matcher_conf)
         am = None if area == "none" else self._part("area", area, area_conf)
-        before = pm.feature_stats["hits"]
-        graph, timer = self._per_image(image, am, pm, size or self.conf["size"], segmenter,
-                                       segmenter_conf)
+        size = size or self.conf["size"]
+        graph, timer, hit = self._per_image(image, am, pm, size, segmenter, segmenter_conf,
+                                            None if am is None else self._fusion(size, fusion_conf))
         if timings is not None:
             timings.update(timer.timings)
         hits = {}
-        if pm.per_image_features and self.cache.enabled:  # as PointMatcher.prepare reports
-            hits["features"] = pm.feature_stats["hits"] > before
+        if hit is not None:  # as PointMatcher.prepare reports
+            hits["features"] = hit
         if graph is not None:
             hits["segmentation"] = graph[1]
         return hits
@@ -297,10 +301,13 @@ class Pipeline:
             data, _ = self.cache.get_or_compute(key, lambda: build().to_dict())
             return AreaGraph.from_dict(data), hit
 
-    def _per_image(self, image: np.ndarray, am, pm, size: int, segmenter, segmenter_conf):
+    def _per_image(self, image: np.ndarray, am, pm, size: int, segmenter, segmenter_conf,
+                   fusion: AreaFusion | None = None):
         """One image's cached products for a match (its graph, the area matcher's maps, the
-        point matcher's whole-image features at ``size``) and their timings; the match then
-        finds them in the cache."""
+        point matcher's whole-image features at ``size`` and, with ``fusion``'s shared crop
+        features, its pyramid levels), their timings, and whether the whole-image features
+        were cached already (None: the matcher keeps none); the match then finds them in
+        the cache."""
         timer = _Timer()
         graph = None
         if am is not None:
@@ -308,8 +315,10 @@ class Pipeline:
             with timer("area_matching"):
                 am.prepare(image)
         with timer("point_matching"):
-            pm.prepare(resize_longer(image, size)[0])
-        return graph, timer
+            hit = pm.prepare(resize_longer(image, size)[0]).get("features")
+            if am is not None and fusion is not None and uses_shared_features(pm, fusion.conf):
+                ImageLevels(pm, image, size, fusion.conf).prepare()  # the crops' features
+        return graph, timer, hit
 
     # -- the whole pipeline ------------------------------------------------------------------
     def match(self, image0: np.ndarray, image1: np.ndarray, area: str | None = None,
@@ -336,7 +345,7 @@ class Pipeline:
         timer = _Timer()
         hits: dict[str, bool] = {}
         prepared = self._prepare_pair(image0, image1, am, pm, options.size,
-                                      segmenter, segmenter_conf, timer)
+                                      segmenter, segmenter_conf, timer, hits, fusion_conf)
         area_used, reason = options.area, None
         if options.area in ("none", "auto"):
             with timer("point_matching"):
@@ -357,17 +366,18 @@ class Pipeline:
                 am = self._part("area", area_used, area_conf)
                 later = _Timer()
                 prepared = self._prepare_pair(image0, image1, am, pm, options.size,
-                                              segmenter, segmenter_conf, later)
+                                              segmenter, segmenter_conf, later, hits,
+                                              fusion_conf)
                 for stage, seconds in later.timings.items():
                     timer.timings[stage] = timer.timings.get(stage, 0.0) + seconds
-                graphs, hits = self._pair_graphs(image0, image1, prepared, segmenter,
-                                                 segmenter_conf, timer)
+                graphs = self._pair_graphs(image0, image1, prepared, segmenter,
+                                           segmenter_conf, timer, hits)
                 matched = self._match_by_areas(pm, am, image0, image1, graphs, options.size,
                                                fusion_conf, timer,
                                                matches.inside(image0.shape, image1.shape))
         elif options.area != "none":
-            graphs, hits = self._pair_graphs(image0, image1, prepared, segmenter, segmenter_conf,
-                                             timer)
+            graphs = self._pair_graphs(image0, image1, prepared, segmenter, segmenter_conf,
+                                       timer, hits)
             matched = self._match_by_areas(pm, am, image0, image1, graphs, options.size,
                                            fusion_conf, timer)
         matches = matched.matches.top(options.max_matches)
@@ -403,27 +413,40 @@ class Pipeline:
         return options
 
     def _prepare_pair(self, image0, image1, am, pm, size: int, segmenter, segmenter_conf,
-                      timer: _Timer):
+                      timer: _Timer, hits: dict, fusion_conf=None):
         """With a cache, both images' own products computed (or found) at once
-        (a2pm.parallel), their stages' wall times into ``timer``; returns each image's
-        ``(graph, segmentation hit)`` (None without ``am``).  Without a cache, None."""
+        (a2pm.parallel), their stages' wall times into ``timer``, and whether each image's
+        whole-image features were cached already into ``hits`` (``features0`` /
+        ``features1``, first call only); returns each image's ``(graph, segmentation
+        hit)`` (None without ``am``).  Without a cache, None."""
         if not self.cache.enabled:
             return None
-        (g0, t0), (g1, t1) = both(
-            lambda: self._per_image(image0, am, pm, size, segmenter, segmenter_conf),
-            lambda: self._per_image(image1, am, pm, size, segmenter, segmenter_conf))
+        fusion = None if am is None else self._fusion(size, fusion_conf)
+        (g0, t0, f0), (g1, t1, f1) = both(
+            lambda: self._per_image(image0, am, pm, size, segmenter, segmenter_conf, fusion),
+            lambda: self._per_image(image1, am, pm, size, segmenter, segmenter_conf, fusion))
         for stage in set(t0.timings) | set(t1.timings):  # wall time: they overlapped
             timer.timings[stage] = max(t0.timings.get(stage, 0.0), t1.timings.get(stage, 0.0))
+        for name, hit in (("features0", f0), ("features1", f1)):
+            if hit is not None:
+                hits.setdefault(name, hit)
         return g0, g1
 
-    def _pair_graphs(self, image0, image1, prepared, segmenter, segmenter_conf, timer: _Timer):
+    def _fusion(self, size: int, fusion_conf: Mapping[str, Any] | None) -> AreaFusion:
+        """The fusion of a match at ``size`` with ``fusion_conf`` (built once)."""
+        return self._part("fusion", "gam", {"size": size, "global_size": size,
+                                            **(fusion_conf or {})})
+
+    def _pair_graphs(self, image0, image1, prepared, segmenter, segmenter_conf, timer: _Timer,
+                     hits: dict):
         """Both area graphs, from ``_prepare_pair`` or, without, built now one image after
-        the other (timed in ``timer``), and the cache hits of their segmentations."""
+        the other (timed in ``timer``); the cache hits of their segmentations into ``hits``."""
         if prepared is None:
             prepared = (self.graph(image0, segmenter, segmenter_conf, timer),
                         self.graph(image1, segmenter, segmenter_conf, timer))
         (graph0, hit0), (graph1, hit1) = prepared
-        return (graph0, graph1), {"segmentation0": hit0, "segmentation1": hit1}
+        hits.update(segmentation0=hit0, segmentation1=hit1)
+        return graph0, graph1
 
     def _match_by_areas(self, pm, am, image0, image1, graphs, size: int,
                         fusion_conf: Mapping[str, Any] | None, timer: _Timer,
@@ -432,8 +455,7 @@ class Pipeline:
         (:class:`a2pm.fusion.AreaFusion` with ``pm``), the stages timed in ``timer``.
         ``global_matches``: the whole-image matches when already made (else the fusion
         makes them when it needs them)."""
-        fusion = self._part("fusion", "gam", {"size": size, "global_size": size,
-                                              **(fusion_conf or {})})
+        fusion = self._fusion(size, fusion_conf)
         if global_matches is None and fusion.screens() and can_run_both():
             # two jobs that need nothing of each other: the area pairs and the whole-image
             # matches that screen them, at once (one torch thread each on 2)

@@ -148,6 +148,18 @@ async def _image(request: Request, upload: UploadFile | None, image_id: str | No
                        f"image as {side}_id", field=side)
 
 
+def _pair_hits(hits: dict, jobs: list) -> dict:
+    """The answer's ``cache_hits``, per image (``features0``, ``segmentation1``, ...): the
+    match job's, except where a per-image prepare job ran first, whose hits say whether the
+    image's products were cached before this request (the match job then found them)."""
+    out = dict(hits)
+    for job in jobs:
+        if job["job"] in ("prepare0", "prepare1"):
+            for product, hit in job["cache_hits"].items():
+                out[product + job["job"][-1]] = hit
+    return out
+
+
 def _meta(image: np.ndarray, key: str | None) -> dict:
     from .images import image_id
     return {"id": key or image_id(image), "width": int(image.shape[1]), "height": int(image.shape[0]),
@@ -235,7 +247,7 @@ async def match(request: Request,
                  "F": None if pose["F"] is None else pose["F"].tolist(),
                  "n_inliers": int(mask.sum()) if mask is not None else 0,
                  "inlier_mask": None if mask is None else mask.tolist()},
-        "cache_hits": out["cache_hits"], "settings": {**out["settings"], **{
+        "cache_hits": _pair_hits(out["cache_hits"], jobs), "settings": {**out["settings"], **{
             k: v for k, v in (("K0", kwargs["K0"]), ("K1", kwargs["K1"]),
                               ("area_conf", kwargs["area_conf"]),
                               ("auto_conf", kwargs.get("auto_conf")),

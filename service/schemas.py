@@ -239,7 +239,11 @@ class MatchResponse(BaseModel):
         "choice; null otherwise")
     pose: PoseOut
     timings: dict[str, float] = Field(description="seconds per stage, plus queue, decode, total")
-    cache_hits: dict[str, bool] = Field(description="per cached product (segmentation0, ...)")
+    cache_hits: dict[str, bool] = Field(
+        description="per image and cached product, whether it was cached before this request: "
+                    "features0 / features1 (the point matcher's whole-image features, every "
+                    "sparse matcher, plain matching too), segmentation0 / segmentation1 (when "
+                    "the areas ran)")
     settings: dict[str, Any] = Field(description="the settings used")
     versions: dict[str, Any] = Field(description="code and model versions")
     worker_pid: int

@@ -79,7 +79,7 @@ def cmd_eval(args) -> int:
                             progress=not args.no_progress, pipeline=pipeline,
                             estimator=args.estimator, estimator_threshold=args.estimator_threshold,
                             auto_conf=auto_conf, area_conf=args.area_conf,
-                            segmenter_conf=_segmenter_conf(args))
+                            segmenter_conf=_segmenter_conf(args), fusion_conf=args.fusion_conf)
                for s in sets]
     md = args.markdown
     for r in results:
@@ -171,6 +171,9 @@ def register(commands, bench) -> None:
                    help="override the matcher's keypoint budget")
     p.add_argument("--area-conf", type=json_object, default=None, metavar="JSON",
                    help='the area matcher\'s settings, e.g. \'{"patch_features": "aliked"}\'')
+    p.add_argument("--fusion-conf", type=json_object, default=None, metavar="JSON",
+                   help='the fusion\'s settings (a2pm/fusion/_conf.py), e.g. '
+                        '\'{"crop_features": "extract"}\'')
     p.add_argument("--device", default="auto", help="auto (GPU when present), cpu or cuda[:N]")
     _estimator_args(p)
     _segmenter_args(p)

@@ -70,7 +70,8 @@ def json_safe(value):
 def evaluate_set(evalset: EvalSet, matcher: PointMatcher, size: int = 640, area: str = "none",
                  progress: bool = True, pipeline=None, estimator: str = "opencv",
                  estimator_threshold: float | None = None, auto_conf=None,
-                 area_conf: dict | None = None, segmenter_conf: dict | None = None) -> dict:
+                 area_conf: dict | None = None, segmenter_conf: dict | None = None,
+                 fusion_conf: dict | None = None) -> dict:
     """Evaluate ``matcher`` (alone, or inside ``area`` pairs) on every pair of ``evalset``.
 
     ``pipeline``: the :class:`a2pm.pipeline.Pipeline` to run area methods with (its
@@ -85,7 +86,8 @@ def evaluate_set(evalset: EvalSet, matcher: PointMatcher, size: int = 640, area:
     runs the areas, within that pair's seconds; later pairs find it cached), and each row
     says what ran (``area_used``) and why (``auto_reason``).  Plain rows carry the same
     figures of the whole-image match (``evidence``), the rule's input.
-    ``area_conf``: the area matcher's overrides (recorded in the result when given).
+    ``area_conf``: the area matcher's overrides, ``fusion_conf`` the fusion's (each
+    recorded in the result when given).
     ``segmenter_conf``: the segmenter's settings for area methods (a preset and/or
     overrides, :mod:`a2pm.segmentation`); None: its defaults.
     """
@@ -108,7 +110,7 @@ def evaluate_set(evalset: EvalSet, matcher: PointMatcher, size: int = 640, area:
         K = {"K0": pair.K0, "K1": pair.K1} if area == "auto" else {}  # the rule's rotation
         return pipeline.match(image0, image1, area=area, matcher=matcher.name, size=size, **K,
                               matcher_conf=dict(matcher.conf), area_conf=area_conf,
-                              segmenter_conf=segmenter_conf,
+                              segmenter_conf=segmenter_conf, fusion_conf=fusion_conf,
                               **({"auto_conf": auto_conf} if area == "auto" else {}))
 
     rows = []
@@ -151,6 +153,7 @@ def evaluate_set(evalset: EvalSet, matcher: PointMatcher, size: int = 640, area:
         "matcher": matcher.name,
         "area": area,
         **({"area_conf": dict(area_conf)} if area_conf else {}),
+        **({"fusion_conf": dict(fusion_conf)} if fusion_conf else {}),
         "size": size,
         "estimator": estimator,
         "estimator_threshold": estimator_threshold,

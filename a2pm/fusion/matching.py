@@ -13,11 +13,12 @@ from ..image_io import check_image, resize_longer
 from ..point_matchers.base import Matches
 from ._conf import make_conf
 from .boxes import clip_box, parse_area_pairs, points_inside
-from .crop import Crop, crop_area, pm_input_size
+from .crop import Crop, CropGeometry, crop_area, crop_geometry, pm_input_size
+from .shared import ImageLevels, match_shared
 
 log = logging.getLogger(__name__)
 
-__all__ = ["AreaPairMatches", "crop_budget", "match_area_pairs", "match_area_pairs_detailed",
+__all__ = ["AreaPairMatches", "crop_budget", "uses_shared_features", "match_area_pairs", "match_area_pairs_detailed",
            "match_global"]
 
 
@@ -60,9 +61,10 @@ def _run_matcher(matcher, pairs: list, batch_size: int) -> list[Matches]:
 MIN_CROP_KEYPOINTS = 256
 
 
-def crop_budget(matcher, a: Crop, b: Crop, size: int, aspect_ratio: float,
+def crop_budget(matcher, a, b, size: int, aspect_ratio: float,
                 keypoints: int | None) -> int | None:
-    """The ``max_keypoints`` of a crop pair (None: the matcher's own).
+    """The ``max_keypoints`` of a crop pair (None: the matcher's own); ``a``, ``b``: the
+    crops (:class:`Crop` or :class:`CropGeometry`, anything with ``pixels``).
 
     Only for a matcher whose pair step is quadratic in keypoints: ``keypoints`` at the full
     PM input (``pm_input_size(size, aspect_ratio)`` pixels), in proportion to the larger
@@ -73,7 +75,7 @@ def crop_budget(matcher, a: Crop, b: Crop, size: int, aspect_ratio: float,
             or "max_keypoints" not in matcher.conf:
         return None
     full_w, full_h = pm_input_size(size, aspect_ratio)
-    pixels = max(a.image.shape[0] * a.image.shape[1], b.image.shape[0] * b.image.shape[1])
+    pixels = max(a.pixels, b.pixels)
     budget = keypoints * min(1.0, pixels / (full_w * full_h))
     budget = max(MIN_CROP_KEYPOINTS, 64 * int(round(budget / 64)))
     return None if budget >= matcher.conf["max_keypoints"] else budget
@@ -90,6 +92,13 @@ def _run_budgeted(matcher, pairs: list, budgets: list, batch_size: int) -> list[
     return out
 
 
+def uses_shared_features(matcher, conf: Mapping[str, Any]) -> bool:
+    """Whether the crops of ``matcher`` take their image's shared features (setting
+    ``crop_features``; a matcher without per-image features always extracts per crop)."""
+    return conf["crop_features"] == "shared" and getattr(matcher, "per_image_features", False) \
+        and "max_keypoints" in matcher.conf
+
+
 def match_area_pairs_detailed(matcher, image0: np.ndarray, image1: np.ndarray, area_pairs: Any,
                               size: int | None = None,
                               conf: Mapping[str, Any] | None = None) -> list[AreaPairMatches]:
@@ -104,29 +113,35 @@ def match_area_pairs_detailed(matcher, image0: np.ndarray, image1: np.ndarray, a
     image0, image1 = check_image(image0, "image0"), check_image(image1, "image1")
     (h0, w0), (h1, w1) = image0.shape[:2], image1.shape[:2]
     parsed = parse_area_pairs(area_pairs)
-    crops: list[tuple[Crop, Crop] | None] = []
+    kw = dict(size=conf["size"], aspect_ratio=conf["aspect_ratio"], scale=conf["crop_scale"],
+              fit=conf["fit"], max_zoom=conf["max_zoom"])
+    geometries: list[tuple[CropGeometry, CropGeometry] | None] = []
     for i, (b0, b1) in enumerate(parsed):
         c0, c1 = clip_box(b0, w0, h0), clip_box(b1, w1, h1)
         if c0 is None or c1 is None:
             log.warning("area pair %d skipped: degenerate box %s / %s", i, b0.tolist(), b1.tolist())
-            crops.append(None)
+            geometries.append(None)
             continue
-        kw = dict(size=conf["size"], aspect_ratio=conf["aspect_ratio"], scale=conf["crop_scale"],
-                  fit=conf["fit"], max_zoom=conf["max_zoom"])
-        crops.append((crop_area(image0, c0, **kw), crop_area(image1, c1, **kw)))
-    todo = [c for c in crops if c is not None]
+        geometries.append((crop_geometry(image0.shape, c0, **kw),
+                           crop_geometry(image1.shape, c1, **kw)))
+    todo = [g for g in geometries if g is not None]
     budgets = [crop_budget(matcher, a, b, conf["size"], conf["aspect_ratio"], conf["crop_keypoints"])
                for a, b in todo]
-    raw = iter(_run_budgeted(matcher, [(a.image, b.image) for a, b in todo], budgets,
-                             conf["batch_size"]))
+    if uses_shared_features(matcher, conf):
+        raw = iter(match_shared(matcher, ImageLevels(matcher, image0, conf["size"], conf),
+                                ImageLevels(matcher, image1, conf["size"], conf), todo, budgets))
+    else:
+        crops = [(crop_area(image0, a.box, **kw), crop_area(image1, b.box, **kw)) for a, b in todo]
+        got = _run_budgeted(matcher, [(a.image, b.image) for a, b in crops], budgets,
+                            conf["batch_size"])
+        raw = iter([(a, b, m) for (a, b), m in zip(crops, got)])
     out = []
-    for (b0, b1), pair in zip(parsed, crops):
+    for (b0, b1), pair in zip(parsed, geometries):
         if pair is None:
             out.append(AreaPairMatches(tuple(b0.tolist()), tuple(b1.tolist()), False, None, None,
                                        Matches.empty(), 0))
             continue
-        a, b = pair
-        m = next(raw)
+        a, b, m = next(raw)
         full = m.transformed(a.scale, a.offset, b.scale, b.offset)
         lim0, lim1 = (a.box, b.box) if conf["inside"] == "area" else (a.window, b.window)
         keep = points_inside(full.points0, lim0) & points_inside(full.points1, lim1)

@@ -14,7 +14,12 @@ from ..device import resolve_device
 from ..image_io import check_image
 from ..parallel import both
 
-__all__ = ["Matches", "PointMatcher", "feature_tensor", "image_to_tensor", "pad_to"]
+__all__ = ["Matches", "PointMatcher", "feature_tensor", "image_to_tensor", "pad_to",
+           "PAIR_MATCHES_VERSION"]
+
+#: bump when ``match_features``' output changes for the same features, so cached pair
+#: matches of older code are not reused (a ``features_version`` bump renews them too)
+PAIR_MATCHES_VERSION = "1"
 
 
 @dataclass(frozen=True)
@@ -87,7 +92,10 @@ class PointMatcher:
     ``cache``: an :class:`a2pm.cache.Cache`; a sparse matcher then keeps each
     image's features in it by content (key: the image's pixels, the matcher's name
     and conf, ``features_version``), so N pairs over M images cost M extractions
-    and N ``match_features`` calls.  ``feature_stats`` counts extractions and hits.
+    and N ``match_features`` calls, and each pair's matches (key: both images' feature
+    keys in order, the conf, ``features_version`` and :data:`PAIR_MATCHES_VERSION`), so a
+    pair matched again costs no ``match_features`` call.  ``feature_stats`` counts
+    extractions, feature hits and pair hits.
     """
 
     name: ClassVar[str] = ""
@@ -107,7 +115,7 @@ class PointMatcher:
         self.conf = merge_conf(self.default_conf, conf, owner=f"matcher '{self.name}'")
         self.device = resolve_device(device)
         self.cache = cache if cache is not None else NullCache()
-        self.feature_stats = {"extractions": 0, "hits": 0}
+        self.feature_stats = {"extractions": 0, "hits": 0, "pair_hits": 0}
         self._variants: dict[tuple, "PointMatcher"] = {}
 
     @property
@@ -132,21 +140,47 @@ class PointMatcher:
         then each pair's are matched.  Measured on 2 vCPUs, four 640 x 490 crops: XFeat
         0.43 -> 0.29 s, ALIKED 3.27 -> 2.31 s against one after the other on both threads
         (the convolutions and keypoint sampling of one image do not keep two cores busy)."""
-        feats0, feats1 = both(lambda: [self.features(a) for a, _ in pairs],
-                              lambda: [self.features(b) for _, b in pairs])
+        if not self.cache.enabled:
+            feats0, feats1 = both(lambda: [self.features(a) for a, _ in pairs],
+                                  lambda: [self.features(b) for _, b in pairs])
+            with torch.inference_mode():
+                return [self.match_features(f0, f1).inside(a.shape, b.shape)
+                        for (a, b), f0, f1 in zip(pairs, feats0, feats1)]
+        # with a cache, a pair matched before is answered from it (its features not even
+        # read); the others' features come from (or go to) the cache, then are matched
+        keys = both(lambda: [self._feature_key(pad_to(a, self.min_side)) for a, _ in pairs],
+                    lambda: [self._feature_key(pad_to(b, self.min_side)) for _, b in pairs])
+        pair_keys = [self._pair_key(k0, k1) for k0, k1 in zip(*keys)]
+        found = [self.cache.get(key) for key in pair_keys]
+        todo = [i for i, got in enumerate(found) if got is None]
+        self.feature_stats["pair_hits"] += len(pairs) - len(todo)
+        feats0, feats1 = both(
+            lambda: [self.features(pairs[i][0], keys[0][i]) for i in todo],
+            lambda: [self.features(pairs[i][1], keys[1][i]) for i in todo])
         with torch.inference_mode():
-            return [self.match_features(f0, f1).inside(a.shape, b.shape)
-                    for (a, b), f0, f1 in zip(pairs, feats0, feats1)]
+            for i, f0, f1 in zip(todo, feats0, feats1):
+                m = self.match_features(f0, f1)
+                found[i] = self.cache.set(pair_keys[i], {
+                    "points0": m.points0, "points1": m.points1, "confidence": m.confidence})
+        return [Matches(m["points0"], m["points1"], m["confidence"]).inside(a.shape, b.shape)
+                for (a, b), m in zip(pairs, found)]
 
-    def features(self, image: np.ndarray) -> dict:
+    def _pair_key(self, key0: str, key1: str) -> str:
+        """The cache key of the matches between the images of feature keys ``key0``, ``key1``
+        (in that order) with this matcher's conf."""
+        return content_key(f"{key0}/{key1}".encode(), f"pair_matches/{self.name}",
+                           dict(self.conf), f"{self.features_version}.{PAIR_MATCHES_VERSION}")
+
+    def features(self, image: np.ndarray, key: str | None = None) -> dict:
         """``extract(image)``, from the cache when it holds this image's features (an image
-        with a side under :attr:`min_side` is extracted padded, :func:`pad_to`)."""
+        with a side under :attr:`min_side` is extracted padded, :func:`pad_to`); ``key``:
+        its :meth:`feature_key` when the caller has it already."""
         image = pad_to(check_image(image, "image"), self.min_side)
         if not self.cache.enabled:
             self.feature_stats["extractions"] += 1
             with torch.inference_mode():
                 return self.extract(image)
-        key = self._feature_key(image)
+        key = key or self._feature_key(image)
 
         def compute():
             with torch.inference_mode():

@@ -52,7 +52,9 @@ def test_a_strong_pair_skips_the_areas_and_segments_nothing(tmp_path, strong):
     # no segmenter was built, nothing was segmented, no area stage ran
     assert _segmenters(pipeline) == []
     assert "segmentation" not in result.timings and "area_matching" not in result.timings
-    assert result.cache_hits == {} and result.areas == () and result.n_area_pairs == 0
+    # the whole-image features were computed by this match (cached now, per image)
+    assert result.cache_hits == {"features0": False, "features1": False}
+    assert result.areas == () and result.n_area_pairs == 0
     # the answer is plain matching's
     plain = match_whole(get_matcher(MATCHER), a, b, 640)
     assert np.array_equal(result.matches.points0, plain.points0)
@@ -79,7 +81,8 @@ def test_a_weak_pair_runs_dmesa_on_the_same_whole_image_match(tmp_path, weak):
             assert reason["figures"][name] > reason["thresholds"]["max_rotation_deg"]
         else:
             assert reason["figures"][name] < reason["thresholds"][keys[name]]
-    assert result.cache_hits == {"segmentation0": False, "segmentation1": False}
+    assert result.cache_hits == {"segmentation0": False, "segmentation1": False,
+                                  "features0": False, "features1": False}
     assert len(_segmenters(pipeline)) == 1 and result.n_area_pairs > 0
     assert {"segmentation", "area_matching", "fusion"} <= set(result.timings)
     # the whole-image match was reused, not made again by the fusion

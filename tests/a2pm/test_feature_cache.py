@@ -1,5 +1,6 @@
 """Per-image features of the sparse matchers and XFeat*, cached by content: the same matches as
-without the cache, and N pairs over M images cost M extractions."""
+without the cache, N pairs over M images cost M extractions, and a pair matched again costs
+no match."""
 
 from __future__ import annotations
 
@@ -33,13 +34,22 @@ def test_cached_features_give_the_same_matches(name, images, tmp_path):
         assert len(a) > 20
         assert np.array_equal(a.points0, b.points0) and np.array_equal(a.points1, b.points1)
         assert np.allclose(a.confidence, b.confidence)
-    # 6 pairs over 3 images: 3 extractions (one per image), every other lookup a hit
-    assert cached.feature_stats == {"extractions": 3, "hits": 2 * len(pairs) - 3}
+    # 3 pairs over 3 images, each twice: 3 extractions (one per image), every other feature
+    # lookup of the first round a hit, and the second round answered by the pairs' matches
+    assert cached.feature_stats == {"extractions": 3, "hits": 3, "pair_hits": 3}
     assert plain.feature_stats["extractions"] == 2 * len(pairs)
-    # a new matcher on the same store: nothing extracted again
+    # a new matcher on the same store: nothing extracted or matched again
     again = get_matcher(name, conf, device="cpu", cache=Cache(tmp_path))
     again.match(images[0], images[1])
-    assert again.feature_stats == {"extractions": 0, "hits": 2}
+    assert again.feature_stats == {"extractions": 0, "hits": 0, "pair_hits": 1}
+    # the other order is another pair (its matches are matched anew, from cached features)
+    swapped = again.match(images[1], images[0])
+    assert again.feature_stats == {"extractions": 0, "hits": 2, "pair_hits": 1}
+    assert len(swapped) > 20
+    # another conf is another question: its features and matches are its own
+    other = get_matcher(name, {"max_keypoints": 256}, device="cpu", cache=Cache(tmp_path))
+    other.match(images[0], images[1])
+    assert other.feature_stats == {"extractions": 2, "hits": 0, "pair_hits": 0}
 
 
 def test_prepare_puts_the_default_matchers_features_in_the_cache(images, tmp_path):
@@ -55,6 +65,12 @@ def test_prepare_puts_the_default_matchers_features_in_the_cache(images, tmp_pat
     assert pm.feature_stats["extractions"] == before["extractions"]  # both from the cache
     # found twice each: by the match's per-image step (a2pm.parallel), then by the match
     assert pm.feature_stats["hits"] == before["hits"] + 4
+    # the same pair again: its matches from the cache, the features only looked up by the
+    # per-image step
+    again = pipe.match(images[0], images[1], area="none")
+    assert np.array_equal(again.matches.points0, r.matches.points0)
+    assert pm.feature_stats["pair_hits"] == before["pair_hits"] + 1
+    assert pm.feature_stats["hits"] == before["hits"] + 6
     # XFeat*'s per-image features too (the default matcher's whole-image match of a warm pair)
     star = Pipeline({"matcher": "xfeat_star", "size": 320}, device="cpu", cache=Cache(tmp_path))
     assert star.prepare(images[0], "none") == {"features": False}

@@ -73,9 +73,11 @@ def test_a_cached_match_prepares_both_images_at_once_to_the_same_areas(tmp_path,
     a, b = read_image(root / row["image0"]), read_image(root / row["image1"])
     pipe = Pipeline({"area": "dmesa", "matcher": "sift"}, cache=Cache(tmp_path / "cache"))
     first = pipe.match(a, b)
-    assert first.cache_hits == {"segmentation0": False, "segmentation1": False}
+    assert first.cache_hits == {"segmentation0": False, "segmentation1": False,
+                                "features0": False, "features1": False}
     again = pipe.match(a, b)
-    assert again.cache_hits == {"segmentation0": True, "segmentation1": True}
+    assert again.cache_hits == {"segmentation0": True, "segmentation1": True,
+                                "features0": True, "features1": True}
     assert np.array_equal(again.matches.points0, first.matches.points0)
     # what the two threads computed (1 torch thread each) is what one thread computes alone
     seg = pipe._part("segmenter", "mobilesam", None)

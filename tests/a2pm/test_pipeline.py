@@ -47,7 +47,8 @@ def test_dmesa_end_to_end_pose_against_ground_truth(pipeline, rgbd_pair):
     assert {"segmentation", "area_graph", "area_matching", "point_matching", "pose"} <= set(result.timings)
     # the second call reuses the cached segmentations and gives the same answer
     again = pipeline.match(a, b, area="dmesa", matcher="xfeat", size=480, K0=row["K0"], K1=row["K1"])
-    assert again.cache_hits == {"segmentation0": True, "segmentation1": True}
+    assert again.cache_hits == {"segmentation0": True, "segmentation1": True,
+                                "features0": True, "features1": True}
     assert np.array_equal(again.matches.points0, result.matches.points0)
 
 
@@ -97,7 +98,10 @@ def test_prepare_fills_the_per_image_caches(tmp_path, rgbd_pair):
     pipeline.prepare(b, "dmesa")
     before = pipeline.cache.stats()
     result = pipeline.match(a, b, area="dmesa", matcher="xfeat", size=480)
-    assert result.cache_hits == {"segmentation0": True, "segmentation1": True}
+    # the segmentations were prepared; XFeat's features at 480 were not (prepare used the
+    # default matcher and size), and the answer says so per image
+    assert result.cache_hits == {"segmentation0": True, "segmentation1": True,
+                                 "features0": False, "features1": False}
     after = pipeline.cache.stats()
     # descriptor maps and area graphs were cached too: what was computed is XFeat's point
     # features (the whole images' and the crops', stored by content as the sparse matchers'

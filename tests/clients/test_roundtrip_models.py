@@ -59,7 +59,8 @@ def test_dmesa_round_trip_pose_against_ground_truth(server, row, data_dir):
         # (XFeat's features too: a sparse matcher's per-image product, cached by the match)
         assert ref0.id == r.image0.id and ref0.cache_hits == {"features": True, "segmentation": True}
         again = c.match(ref0, ref1, K0=row["K0"], K1=row["K1"])
-        assert again.cache_hits == {"segmentation0": True, "segmentation1": True}
+        assert again.cache_hits == {"segmentation0": True, "segmentation1": True,
+                                "features0": True, "features1": True}
         assert np.array_equal(again.points0, r.points0)  # deterministic, same answer
         check_pose(again, row)
 

@@ -57,7 +57,9 @@ def test_a_never_seen_pair_is_prepared_on_both_workers_at_once(server):
     assert max(j["started"] for j in prep.values()) < min(j["ended"] for j in prep.values())
     assert all(j["cache_hits"]["segmentation"] is False for j in prep.values())
     assert all(j["stages"]["segmentation"] > 0 for j in prep.values())
-    assert body["cache_hits"] == {"segmentation0": True, "segmentation1": True}
+    # per image, whether it was cached before this request: the prepare jobs computed them
+    assert body["cache_hits"] == {"segmentation0": False, "segmentation1": False,
+                                  "features0": False, "features1": False}
     assert body["timings"]["prepare"] > 0
     # the match job then runs on one worker with both's threads (the pool lends the idle
     # worker's core; a Ray replica's CPUs are its own)
@@ -84,7 +86,8 @@ def test_the_answer_equals_that_of_one_worker_doing_everything(server, tmp_path_
     finally:
         single_server.stop()
     assert single["prepare"] == "off" and [j["job"] for j in single["jobs"]] == ["match"]
-    assert single["cache_hits"] == {"segmentation0": False, "segmentation1": False}
+    assert single["cache_hits"] == {"segmentation0": False, "segmentation1": False,
+                                  "features0": False, "features1": False}
     for key in ("matches", "areas", "n_area_pairs", "fallback_used", "pose"):
         assert split[key] == single[key], key
     assert split["matches"]["count"] > 0
