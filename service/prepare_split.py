@@ -46,7 +46,7 @@ from .errors import DeadlineExceeded, WorkerDied
 __all__ = ["SeenImages", "preparation", "run_match", "job_record"]
 
 #: the match options that change an image's cached products
-_PRODUCT_OPTIONS = ("area", "matcher", "size", "matcher_conf", "area_conf")
+_PRODUCT_OPTIONS = ("area", "matcher", "size", "matcher_conf", "area_conf", "fusion_conf")
 
 
 def preparation(options: dict) -> dict:

@@ -73,6 +73,11 @@ class MatchOptions(BaseModel):
         None, ge=64, le=32768, description="LightGlue matchers: the keypoints of an area crop at "
         "the full crop size, fewer for a smaller crop (fusion; default 1024; at most "
         "max_keypoints)")
+    crop_features: Literal["extract", "shared"] | None = Field(
+        None, description="area methods: 'extract' (default) extracts each area crop anew; "
+        "'shared' takes a crop's keypoints from its image's features, extracted once per image "
+        "and pyramid level and cached, so an image in many pairs is extracted once "
+        "(a2pm/fusion/shared.py)")
     consistency: Literal["global", "consensus", "median", "mean"] | None = Field(
         None, description="GAM consistency of an area pair (see a2pm/fusion/_conf.py)")
     mesa_max_energy: float | None = Field(
@@ -112,6 +117,7 @@ class MatchOptions(BaseModel):
                                 field=f"options.{missing}")
         fusion = {k: v for k, v in (("max_areas", self.max_areas),
                                     ("crop_keypoints", self.crop_keypoints),
+                                    ("crop_features", self.crop_features),
                                     ("consistency", self.consistency)) if v is not None}
         area = self.area or defaults["area"]
         area_conf = None

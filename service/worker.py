@@ -106,7 +106,8 @@ def _run_prepare(pipeline, payload: dict) -> dict:
     timings: dict = {}
     hits = pipeline.prepare(payload["image"], payload["area"], area_conf=payload.get("area_conf"),
                             matcher=payload.get("matcher"), size=payload.get("size"),
-                            matcher_conf=payload.get("matcher_conf"), timings=timings)
+                            matcher_conf=payload.get("matcher_conf"), timings=timings,
+                            fusion_conf=payload.get("fusion_conf"))
     return {"cache_hits": hits, "seconds": time.perf_counter() - t0, "timings": timings,
             "started": started, "ended": time.time()}
 

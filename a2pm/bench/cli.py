@@ -31,22 +31,49 @@ def cmd_bench_match(args) -> int:
     out = bench_match(args.data, args.matcher, args.area, args.size, args.limit, args.device,
                       max_areas=args.max_areas, mesa_similarity=args.mesa_similarity,
                       cold=args.cold,
-                      crop_keypoints=getattr(args, "crop_keypoints", "default"))
-    rows = [["matcher call " + out["matcher"], 1000 * out["matcher_seconds_per_pair"],
-             out["matcher_seconds_per_pair"] / out["plain_seconds_per_pair"]],
-            ["plain " + out["matcher"] + " (pipeline, area none)", 1000 * out["plain_seconds_per_pair"], 1.0],
-            [f"{out['area']} + {out['matcher']}", 1000 * out["a2pm_seconds_per_pair"], out["ratio"]]]
+                      crop_keypoints=getattr(args, "crop_keypoints", "default"),
+                      crop_features=args.crop_features)
+    print(f"{out['n_pairs']} pairs, {out['matcher']} at {out['size']}, area {out['area']}; "
+          f"decoding both files {1000 * out['decode_seconds_per_pair']:.0f} ms a pair")
+    route = f"{out['area']} + {out['matcher']}"
+    cold = "cold_seconds_per_pair" in out
+    head = ["method", "seen ms/pair", "x plain", "again ms/pair"] + (
+        ["never seen ms/pair", "x plain"] if cold else [])
+
+    def row(label, seen, ratio, again, cold_s=None, cold_ratio=None):
+        return [label, 1000 * seen, ratio, 1000 * again] + (
+            [1000 * cold_s, cold_ratio] if cold else [])
+    rows = [["matcher call " + out["matcher"] + " (no cache)", 1000 * out["matcher_seconds_per_pair"],
+             out["matcher_seconds_per_pair"] / out["plain_seconds_per_pair"], None]
+            + ([None, None] if cold else []),
+            row("plain " + out["matcher"] + " (pipeline, area none)",
+                out["plain_seconds_per_pair"], 1.0, out["repeat_plain_seconds_per_pair"],
+                out.get("cold_plain_seconds_per_pair"), 1.0)]
+    for mode, r in out["routes"].items():
+        rows.append(row(f"{route}, crops {mode}", r["seconds_per_pair"], r["ratio"],
+                        r["repeat_seconds_per_pair"], r.get("cold_seconds_per_pair"),
+                        r.get("cold_ratio")))
     if "whole_budget_seconds_per_pair" in out:
-        rows.append([f"{out['area']} + {out['matcher']}, crops with the whole keypoint budget",
-                     1000 * out["whole_budget_seconds_per_pair"], out["whole_budget_ratio"]])
-    print(format_table(["method", "ms/pair", "x plain"], rows))
+        rows.append([f"{route}, crops with the whole keypoint budget",
+                     1000 * out["whole_budget_seconds_per_pair"], out["whole_budget_ratio"],
+                     None] + ([None, None] if cold else []))
+    print(format_table(head, rows))
     print()
-    print(format_table(["stage (A2PM)", "ms/pair"],
-                       [[k, 1000 * v] for k, v in out["stages"].items()]))
-    print(f"\narea matching {1000 * out['area_seconds_per_pair']:.0f} ms/pair "
-          f"(target <= 300), A2PM / plain = {out['ratio']:.2f} (target <= 2), {out['n_pairs']} pairs; "
-          f"area pairs found {out['area_pairs_found_per_pair']:.1f}, point-matched "
-          f"{out['area_pairs_matched_per_pair']:.1f} per pair (max_areas {out['max_areas']})")
+    stage_rows = []
+    names = [("plain", out["plain_stages"], out.get("cold_plain_stages", {}))]
+    names += [(mode, r["stages"], r.get("cold_stages", {})) for mode, r in out["routes"].items()]
+    for stage in dict.fromkeys(k for _, seen, c in names for k in (*seen, *c)):
+        stage_rows.append([stage] + [1000 * d.get(stage, 0.0) for _, seen, c in names
+                                     for d in ((seen, c) if cold else (seen,))])
+    print(format_table(["stage ms/pair"] + [f"{n} {w}" for n, _, _ in names
+                                            for w in (("seen", "never") if cold else ("seen",))],
+                       stage_rows))
+    print(f"\narea pairs found {out['area_pairs_found_per_pair']:.1f}, point-matched "
+          f"{out['area_pairs_matched_per_pair']:.1f} per pair (max_areas {out['max_areas']}); "
+          f"the same pair again: {out['repeat_ratio']:.2f}x its seen time")
+    if cold:
+        print(f"never seen: A2PM / plain = {out['cold_ratio']:.2f}; seen / never seen = "
+              f"{out['seen_over_cold']:.2f}")
     if out["area"] == "auto":
         print(f"area auto: the areas ran on {100 * out['areas_share']:.0f} % of the pairs")
     if "mesa_over_dmesa" in out:
@@ -61,11 +88,6 @@ def cmd_bench_match(args) -> int:
               f"{out['similarity_evaluations_unpruned']:.0f} without "
               f"({out['similarity_pruned']:.0f} answered by pruning); "
               f"MESA areas per pair {out['mesa_areas_per_pair']:.1f}")
-    if "cold_seconds_per_pair" in out:
-        print(f"\ncold (never-seen pair, empty cache): A2PM {out['cold_seconds_per_pair']:.2f} s, "
-              f"plain {out['cold_plain_seconds_per_pair']:.2f} s per pair, ratio "
-              f"{out['cold_ratio']:.2f}; stages (ms) " + ", ".join(
-                  f"{k} {1000 * v:.0f}" for k, v in out["cold_stages"].items()))
     if args.json:
         write_json_atomic(args.json, out)
     return 0
@@ -103,6 +125,10 @@ def _register_match(bench) -> None:
                    help="with --area mesa: MESA's area similarity (default: image)")
     p.add_argument("--cold", action="store_true",
                    help="also time each pair never seen (cache emptied first): cold_seconds_per_pair")
+    p.add_argument("--crop-features", choices=["extract", "shared", "both"], default=None,
+                   help="area crops extracted anew or taken from the images' shared features; "
+                        "both: each timed in the same loops (default: the fusion's, "
+                        f"{fusion_defaults['crop_features']})")
     p.add_argument("--json", metavar="OUT")
     p.set_defaults(func=cmd_bench_match)
 

@@ -47,12 +47,15 @@ _SCORE_KEYS = ("keypoint_scores", "scores")
 
 def level_sides(shape, size: int, max_scale: float) -> list[int]:
     """The longer sides of an image's pyramid levels: ``size * 2**k`` while at most
-    ``max_scale`` times the image's longer side; ``[size]`` at least."""
+    ``max_scale`` times the image's longer side, then that cap where it is over 1.25x the
+    last; ``[size]`` at least."""
     longer = max(shape[:2])
-    limit = longer * float(max_scale)
+    limit = int(round(longer * float(max_scale)))
     sides = [int(size)]
     while sides[-1] * 2 <= limit:
         sides.append(sides[-1] * 2)
+    if limit > sides[-1] * 1.25:  # the cap itself, where it is well above the last double
+        sides.append(limit)
     return sides
 
 

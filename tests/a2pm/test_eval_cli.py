@@ -236,6 +236,22 @@ def test_bench_match_mesa_reports_mesa_against_dmesa_pruning_cold_pair_and_budge
                                                       / out["plain_seconds_per_pair"])
 
 
+def test_bench_match_times_both_crop_routes_seen_again_and_never_seen(data_dir, tmp_path):
+    from a2pm.bench.match import bench_match
+    sub = subset(data_dir, "rgbd", ["rgbd_4_5"], tmp_path / "rgbd")
+    out = bench_match(str(sub), matcher="xfeat", area="dmesa", size=320, cold=True,
+                      crop_features="both")
+    assert set(out["routes"]) == {"extract", "shared"} and out["crop_features"] == "extract"
+    for mode, r in out["routes"].items():
+        # the same pair again is answered from its cached matches: no matcher runs
+        assert r["repeat_seconds_per_pair"] < r["seconds_per_pair"] < r["cold_seconds_per_pair"]
+        assert r["cold_stages"]["segmentation"] > 10 * r["stages"].get("segmentation", 0.0)
+        assert r["ratio"] == pytest.approx(r["seconds_per_pair"] / out["plain_seconds_per_pair"])
+    assert out["decode_seconds_per_pair"] > 0
+    assert "point_matching" in out["plain_stages"] and "point_matching" in out["cold_plain_stages"]
+    assert out["repeat_plain_seconds_per_pair"] < out["plain_seconds_per_pair"]
+
+
 @pytest.mark.parametrize("bad", ["0", "1.5", "half", "-3"])
 def test_bench_match_refuses_crop_keypoints_that_are_not_a_count(bad, capsys):
     from a2pm.cli import main

@@ -29,6 +29,8 @@ def test_levels_double_from_the_whole_image_size_up_to_the_cap():
     assert level_sides((480, 640), 640, 1.0) == [640]             # native already
     assert level_sides((1024, 1536), 640, 1.0) == [640, 1280]     # never upsampled
     assert level_sides((1024, 1536), 640, 2.0) == [640, 1280, 2560]
+    assert level_sides((360, 540), 640, 2.0) == [640, 1080]       # the cap, 1.7x the last
+    assert level_sides((1024, 1400), 640, 1.0) == [640, 1280]     # 1400: under 1.25 x 1280
     assert level_sides((100, 120), 640, 1.0) == [640]             # the whole image's, always
     # a crop's zoom picks the level nearest in ratio: 1536 px long, zoom 0.42 -> 640 px
     assert nearest_level([640, 1280], 1536, 0.42) == 0

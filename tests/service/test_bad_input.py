@@ -143,6 +143,7 @@ def test_too_many_pixels_is_413_before_decoding(http, files):
     ({"estimator": "ransac"}, "options.estimator", "poselib"),
     ({"crop_keypoints": 1.5}, "options.crop_keypoints", "integer"),
     ({"crop_keypoints": 10}, "options.crop_keypoints", "64"),
+    ({"crop_features": "reuse"}, "options.crop_features", "shared"),
     ({"estimator_threshold": 0}, "options.estimator_threshold", "0"),
 ])
 def test_bad_options_are_422_naming_field_and_allowed(http, files, options, field, needle):

@@ -38,3 +38,24 @@ def test_fusion_options_reach_the_pipeline_as_its_fusion_conf():
     got = MatchOptions(crop_keypoints=512, max_areas=3).for_worker(defaults)
     assert got["fusion_conf"] == {"crop_keypoints": 512, "max_areas": 3}
     assert MatchOptions().for_worker(defaults)["fusion_conf"] is None  # the fusion's defaults
+    shared = MatchOptions(crop_features="shared").for_worker(defaults)
+    assert shared["fusion_conf"] == {"crop_features": "shared"}
+
+
+def test_a_split_prepare_job_computes_the_shared_crop_levels(tmp_path):
+    """A prepare job of a match with crop_features 'shared' extracts the image's pyramid
+    levels, so the match job finds every crop's features cached."""
+    from service.prepare_split import preparation
+    from service.worker import _run_prepare
+    a, b = warmup_images()
+    pipeline = Pipeline(cache=Cache(tmp_path / "cache"))
+    opts = {"area": "dmesa", "matcher": "xfeat", "size": 160,
+            "fusion_conf": {"crop_features": "shared"}}
+    for image in (a, b):
+        _run_prepare(pipeline, {"image": image, **preparation(opts)})
+    pm = pipeline._part("matcher", "xfeat", None)
+    extracted = sum(m.feature_stats["extractions"] for m in (pm, *pm._variants.values()))
+    assert extracted >= 4  # each image's whole-image features and its 320 px level
+    out = _run_match(pipeline, {"image0": a, "image1": b, "options": opts})
+    assert out["cache_hits"]["features0"] and out["cache_hits"]["segmentation1"]
+    assert sum(m.feature_stats["extractions"] for m in (pm, *pm._variants.values())) == extracted
