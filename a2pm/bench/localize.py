@@ -16,6 +16,8 @@ pose: position error (the truth's units) and rotation error (degrees).
   database image is truly covisible with a query when at least :data:`COVISIBLE_POINTS` of
   its 3D points (aligned to the truth) project into the query's true view, in front of
   it, seen from directions within :data:`COVISIBLE_ANGLE_DEG` of the query's.
+- ``stages_per_query``: the mean seconds of each stage of a query (decode, features,
+  retrieval, matching, correspondences, pose, total: :data:`a2pm.localize.localize.TIMING_KEYS`);
 - ``seconds_per_query``: the mean wall time of a localization on a warm map (the
   warm-up is not counted; the query's own features are computed inside it).
 - With ``match_calls``: per query, right after it, the same localization again with the
@@ -43,6 +45,7 @@ from typing import Mapping, Sequence
 import numpy as np
 
 from ..errors import InputError
+from ..localize.localize import TIMING_KEYS
 
 __all__ = ["bench_localize", "bench_retrieval", "METRIC_RECALL",
            "RELATIVE_RECALL", "COVISIBLE_POINTS", "COVISIBLE_ANGLE_DEG"]
@@ -259,6 +262,8 @@ def bench_localize(map_path, queries, cameras: Sequence | None, conf: Mapping | 
                        for key, p, a in thresholds},
             "retrieval_recall_at_k": float(np.mean(recalls)) if recalls else None,
             "seconds_per_query": float(np.mean([x["seconds"] for x in rows])) if rows else None,
+            "stages_per_query": {key: float(np.mean([x["timings"].get(key, 0.0) for x in rows]))
+                                 for key in TIMING_KEYS} if rows else {},
             "k": k, "area": loc.conf["area"], "matcher": loc.conf["matcher"], **extra}
 
 

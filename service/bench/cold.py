@@ -16,6 +16,11 @@ changes weighs on all three alike):
    images: the behaviour before :mod:`service.prepare_split`): ``cold_unsplit``.
 3. ``plain``: ``area="none"`` (never seen either: its features are computed in the
    request), then warm.
+4. ``sift``: ``area="none"`` with ``matcher="sift"``, what a user would pick instead
+   (``sift_seconds_per_pair``, ``cold_over_sift``).
+
+Each server's stages (the answers' ``timings``: decode, queue, prepare, segmentation,
+point matching, ...) are kept as medians per pass (``stages``) and printed.
 
 Keys: ``cold_seconds_per_pair``, ``warm_seconds_per_pair``, ``plain_seconds_per_pair``
 (medians), ``cold_unsplit_seconds_per_pair``, ``cold_over_plain``, ``split_speedup``
@@ -73,7 +78,8 @@ def _post(http, blob0: bytes, blob1: bytes, options: dict | None = None) -> dict
 
 def _servers(stack, root: Path, env: dict, workers: int) -> dict:
     from ..launch import ServerProcess
-    extra = {"split": {}, "unsplit": {"A2PM_PREPARE_SPLIT": "0"}, "plain": {"A2PM_AREA": "none"}}
+    extra = {"split": {}, "unsplit": {"A2PM_PREPARE_SPLIT": "0"}, "plain": {"A2PM_AREA": "none"},
+             "sift": {"A2PM_AREA": "none", "A2PM_MATCHER": "sift"}}
     servers = {name: ServerProcess(workers=workers, log_path=root / f"{name}.log",
                                    env={**env, **more, "A2PM_CACHE_DIR": str(root / name)})
                for name, more in extra.items()}
@@ -96,6 +102,13 @@ def _critical_cpu(run: dict) -> float:
     return (max(prep) if prep else 0.0) + sum(match)
 
 
+def _median_stages(runs: list[dict]) -> dict:
+    """Each stage's median seconds over ``runs`` (the answers' ``timings``; a stage a run
+    lacks counts 0 there)."""
+    names = dict.fromkeys(k for r in runs for k in r["timings"])
+    return {k: float(np.median([r["timings"].get(k, 0.0) for r in runs])) for k in names}
+
+
 def _median_cpu(runs: list[dict]) -> float:
     return float(np.median([_critical_cpu(r) for r in runs]))
 
@@ -113,7 +126,7 @@ def bench_service_cold(data: str | None = None, workers: int | None = None,
     out: dict = {"engine": "embedded", "workers": workers, "area": area, "matcher": matcher,
                  "size": size, "n_pairs": len(pairs), "pairs": [[a.name, b.name] for a, b in pairs]}
     import httpx
-    runs = {name: {"cold": [], "warm": []} for name in ("split", "unsplit", "plain")}
+    runs = {name: {"cold": [], "warm": []} for name in ("split", "unsplit", "plain", "sift")}
     with tempfile.TemporaryDirectory(prefix="a2pm-bench-cold-") as scratch, \
             contextlib.ExitStack() as stack:
         env = {"A2PM_AREA": area, "A2PM_MATCHER": matcher, "A2PM_SIZE": str(size)}
@@ -144,6 +157,10 @@ def bench_service_cold(data: str | None = None, workers: int | None = None,
     out["split_speedup"] = out["cold_unsplit_seconds_per_pair"] / out["cold_seconds_per_pair"]
     out["warm_over_plain_warm"] = (out["warm_seconds_per_pair"]
                                    / out["plain_warm_seconds_per_pair"])
+    out["sift_seconds_per_pair"] = _median(runs["sift"]["cold"])
+    out["cold_over_sift"] = out["cold_seconds_per_pair"] / out["sift_seconds_per_pair"]
+    out["stages"] = {name: {passes: _median_stages(r[passes]) for passes in ("cold", "warm")
+                            if r[passes]} for name, r in runs.items()}
     # the keys of a2pm bench service that apply
     out.update(startup_s=up["startup_s"], cold_s=out["cold_seconds_per_pair"],
                warm_s=out["warm_seconds_per_pair"])
@@ -173,3 +190,11 @@ def print_cold_report(out: dict) -> None:
           f"{out['cold_unsplit_cpu_seconds_per_pair']:.2f} s (x{out['cpu_split_speedup']:.2f}), "
           f"plain {out['plain_cpu_seconds_per_pair']:.2f} s: cold / plain = "
           f"{out['cpu_cold_over_plain']:.2f}")
+    print(f"plain SIFT never-seen {out['sift_seconds_per_pair']:.2f} s: cold / SIFT = "
+          f"{out['cold_over_sift']:.2f} (target <= 3)")
+    columns = [(name, passes) for name, by in out["stages"].items() for passes in by]
+    stages = dict.fromkeys(k for name, passes in columns for k in out["stages"][name][passes])
+    print()
+    print(format_table(["stage s (median)"] + [f"{n} {p}" for n, p in columns],
+                       [[k] + [out["stages"][n][p].get(k, 0.0) for n, p in columns]
+                        for k in stages]))

@@ -623,6 +623,9 @@ def test_bench_against_match_calls_and_alignment(built, images, fountain, pipeli
                                                     out["match_calls_seconds"])
     # the warm localization is its match calls and little more (loose: the machine is shared)
     assert 0 < out["ratio_to_matches"] < 2.0
+    stages = out["stages_per_query"]  # per stage, summing to the query's total
+    assert stages["matching"] > 0 and stages["features"] > 0
+    assert sum(v for k, v in stages.items() if k != "total") <= stages["total"] + 1e-3
     a = bench_alignment(built, fountain / "cameras.jsonl", rows)
     assert [r["name"] for r in a["database"]] == NAMES[0::2] and len(a["queries"]) == 3
     assert a["database_position_error_centres_fit_median"] < POSITION_BOUND_M
