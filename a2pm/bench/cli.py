@@ -71,6 +71,8 @@ def cmd_bench_match(args) -> int:
     print(f"\narea pairs found {out['area_pairs_found_per_pair']:.1f}, point-matched "
           f"{out['area_pairs_matched_per_pair']:.1f} per pair (max_areas {out['max_areas']}); "
           f"the same pair again: {out['repeat_ratio']:.2f}x its seen time")
+    print(f"cache {out['cache_bytes_per_image'] / 2 ** 20:.2f} MiB an image (its own products); "
+          f"peak RSS {out['max_rss_bytes'] / 2 ** 30:.2f} GiB")
     if cold:
         print(f"never seen: A2PM / plain = {out['cold_ratio']:.2f}; seen / never seen = "
               f"{out['seen_over_cold']:.2f}")

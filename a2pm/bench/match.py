@@ -11,7 +11,9 @@ Both run in the same process on the same decoded images, each pair in three stat
   segmentations, descriptor maps and features are computed; the models stay loaded (a
   running service).
 
-Each route's seconds per stage are kept for plain and A2PM (``plain_stages``, ``stages``,
+``cache_bytes_per_image``: the cache's bytes on disk an image once its own products are in
+(every route's); ``max_rss_bytes``: the process's peak resident memory.  Each route's
+seconds per stage are kept for plain and A2PM (``plain_stages``, ``stages``,
 ``cold_stages``, ``cold_plain_stages``), decoding the two files too
 (``decode_seconds_per_pair``).  "Plain" is the pipeline with ``area="none"``: the same
 output (matches, and F since no K is given), so the ratio compares like with like; the
@@ -100,6 +102,7 @@ def bench_match(data: str, matcher: str = "xfeat_star", area: str = "dmesa", siz
             # every image's own products, no pair's matches (a route must not find the
             # whole-image matches another route made of the same pair)
             bench.fresh([routes[m] for m in modes])
+            per_image = bench.cache_bytes_per_image()
             for a, b in images:
                 seen[name].append(bench.timed(call, a, b, "seen"))
                 again[name].append(bench.timed(call, a, b, "repeat"))  # its matches cached
@@ -116,7 +119,8 @@ def bench_match(data: str, matcher: str = "xfeat_star", area: str = "dmesa", siz
            "matcher_seconds_per_pair": _mean(seen["matcher"]),
            "crop_features": main, "max_areas": fusion_conf.get("max_areas",
                                                                fusion_defaults["max_areas"]),
-           "crop_keypoints": crop_kp, **bench.area_counts(main)}
+           "crop_keypoints": crop_kp, **bench.area_counts(main),
+           "cache_bytes_per_image": per_image}
     if whole_too:
         out.update(whole_budget_seconds_per_pair=_mean(seen["whole_budget"]),
                    whole_budget_ratio=_mean(seen["whole_budget"]) / p)
@@ -137,8 +141,15 @@ def bench_match(data: str, matcher: str = "xfeat_star", area: str = "dmesa", siz
             "cold_ratio": _mean(cold_s[mode]) / _mean(cold_s["plain"]),
             "cold_stages": bench.stages(mode, "cold")} if cold else {})}
         for mode in modes}
+    out["max_rss_bytes"] = _max_rss()
     bench.close()
     return out
+
+
+def _max_rss() -> int:
+    """This process's peak resident memory in bytes (Linux reports kilobytes)."""
+    import resource
+    return int(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss) * 1024
 
 
 def _mean(values) -> float:
@@ -194,6 +205,12 @@ class _Bench:
             for conf in fusion_confs:
                 self.pipeline.prepare(image, prep_area, area_conf=self.area_conf,
                                       matcher=self.matcher, size=self.size, fusion_conf=conf)
+
+    def cache_bytes_per_image(self) -> float:
+        """The cache's bytes on disk over the distinct images (after :meth:`fresh`: each
+        image's own products, for every route)."""
+        n = len({id(x) for pair in self.images for x in pair})
+        return self.pipeline.cache.stats()["disk_bytes"] / max(1, n)
 
     def cold(self, calls: dict, repeats: int) -> dict:
         """Each call on each pair never seen: the cache emptied first (models loaded)."""

@@ -35,9 +35,11 @@ from .crop import Crop, CropGeometry, pm_input_size
 __all__ = ["ImageLevels", "level_sides", "nearest_level", "crop_features", "match_shared",
            "LEVEL_DENSITY"]
 
-#: choice: a level's keypoints per pixel against a full-size crop's (1.5: a crop's window
-#: then holds its budget even where its keypoints are sparser than the level's mean)
-LEVEL_DENSITY = 1.5
+#: choice (issue 36): a level's keypoints per pixel against a full-size crop's, so that a
+#: crop's window holds its budget even where its keypoints are sparser than the level's
+#: mean.  DMESA + ALIKED-LG on indoor (its 540 px images: level 0 only), AUC@10: 65.57 at
+#: 1.5 (the level is plain's 2048 keypoints), 67.98 at 3 (3072), 66.44 extracting each crop
+LEVEL_DENSITY = 3.0
 #: choice: the most keypoints one level is extracted with (memory: 32k ALIKED keypoints
 #: hold 16 MB of descriptors)
 MAX_LEVEL_KEYPOINTS = 32768

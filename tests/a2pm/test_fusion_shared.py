@@ -18,6 +18,11 @@ from tests.conftest import manifest_rows
 MATCHER = "xfeat_lighterglue"  # the cheapest learned matcher: the same path as ALIKED's
 
 
+def counted(pm, what: str) -> int:
+    """``feature_stats[what]`` of a matcher and its variants (the levels' keypoint budgets)."""
+    return sum(m.feature_stats[what] for m in (pm, *pm._variants.values()))
+
+
 @pytest.fixture(scope="module")
 def strecha(data_dir):
     row = manifest_rows("strecha")[0]
@@ -101,8 +106,8 @@ def test_an_image_is_extracted_once_per_level_for_every_pair_it_is_in(tmp_path, 
             is False
     pm = pipe._part("matcher", MATCHER, None)
 
-    def extracted():  # by the matcher and its variants (other keypoint budgets)
-        return sum(m.feature_stats["extractions"] for m in (pm, *pm._variants.values()))
+    def extracted():
+        return counted(pm, "extractions")
     extractions = extracted()
     for other_image in (b, c):
         r = pipe.match(a, other_image, area="dmesa", matcher=MATCHER, fusion_conf=shared)
@@ -133,3 +138,23 @@ def test_bad_crop_feature_settings_are_refused():
     with pytest.raises(ConfigError) as err:
         make_conf({"shared_max_scale": 0})
     assert err.value.field == "shared_max_scale"
+
+
+def test_cached_levels_of_an_older_extraction_version_are_recomputed(tmp_path, strecha,
+                                                                     monkeypatch):
+    a, b, _ = strecha
+    cache = Cache(tmp_path / "cache")
+    boxes = [((200, 150, 900, 800), (300, 150, 1000, 800))]
+    conf = {"crop_features": "shared"}
+    first = get_matcher(MATCHER, cache=cache)
+    old = match_area_pairs_detailed(first, a, b, boxes, size=640, conf=conf)[0].matches
+    # the same code again: every level and the crop pair's matches come from the cache
+    same = get_matcher(MATCHER, cache=cache)
+    again = match_area_pairs_detailed(same, a, b, boxes, size=640, conf=conf)[0].matches
+    assert counted(same, "extractions") == 0 and np.array_equal(again.points0, old.points0)
+    # a new extraction version: nothing of the old one is read back, all is extracted anew
+    monkeypatch.setattr(type(first), "features_version", "test-next")
+    newer = get_matcher(MATCHER, cache=cache)
+    fresh = match_area_pairs_detailed(newer, a, b, boxes, size=640, conf=conf)[0].matches
+    assert counted(newer, "extractions") >= 2 and counted(newer, "hits") == 0
+    assert np.array_equal(fresh.points0, old.points0)  # the same code: the same matches
