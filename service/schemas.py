@@ -73,11 +73,12 @@ class MatchOptions(BaseModel):
         None, ge=64, le=32768, description="LightGlue matchers: the keypoints of an area crop at "
         "the full crop size, fewer for a smaller crop (fusion; default 1024; at most "
         "max_keypoints)")
-    crop_features: Literal["extract", "shared"] | None = Field(
-        None, description="area methods: 'extract' (default) extracts each area crop anew; "
-        "'shared' takes a crop's keypoints from its image's features, extracted once per image "
-        "and pyramid level and cached, so an image in many pairs is extracted once "
-        "(a2pm/fusion/shared.py)")
+    crop_features: Literal["auto", "extract", "shared"] | None = Field(
+        None, description="area methods: 'extract' extracts each area crop anew; 'shared' "
+        "takes a crop's keypoints from its image's features, extracted once per image and "
+        "pyramid level and cached, so an image in many pairs is extracted once "
+        "(a2pm/fusion/shared.py); 'auto' (default): the matcher's own (shared for "
+        "aliked_lightglue, extract for the XFeat family)")
     consistency: Literal["global", "consensus", "median", "mean"] | None = Field(
         None, description="GAM consistency of an area pair (see a2pm/fusion/_conf.py)")
     mesa_max_energy: float | None = Field(

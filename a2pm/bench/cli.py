@@ -129,8 +129,7 @@ def _register_match(bench) -> None:
                    help="also time each pair never seen (cache emptied first): cold_seconds_per_pair")
     p.add_argument("--crop-features", choices=["extract", "shared", "both"], default=None,
                    help="area crops extracted anew or taken from the images' shared features; "
-                        "both: each timed in the same loops (default: the fusion's, "
-                        f"{fusion_defaults['crop_features']})")
+                        "both: each timed in the same loops (default: the matcher's own)")
     p.add_argument("--json", metavar="OUT")
     p.set_defaults(func=cmd_bench_match)
 

@@ -79,7 +79,10 @@ def bench_match(data: str, matcher: str = "xfeat_star", area: str = "dmesa", siz
                  and crop_kp < pm.conf["max_keypoints"])
     mesa_conf = {} if mesa_similarity is None else {"similarity": mesa_similarity}
     area_conf = mesa_conf if area == "mesa" else None
-    modes = ([fusion_defaults["crop_features"]] if crop_features is None else
+    default_mode = fusion_defaults["crop_features"]
+    if default_mode == "auto":
+        default_mode = pm.crop_features
+    modes = ([default_mode] if crop_features is None else
              ["extract", "shared"] if crop_features == "both" else [crop_features])
     routes = {mode: {**fusion_conf, "crop_features": mode} for mode in modes}
     bench = _Bench(device, images, intrinsics, matcher, area, size, area_conf)

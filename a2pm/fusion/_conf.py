@@ -33,18 +33,19 @@ default_conf: Mapping[str, Any] = {
                             # a pair, indoor 64.45 / 63.73 / 64.51 (small crops: 1.68 / 1.78 /
                             # 1.35 s); aliked_lightglue at 2048 / 1024 / 512: rgbd 88.61 / 88.66 /
                             # 88.27 at 20.77 / 7.52 / 5.32 s (issue 13's note)
-    "crop_features": "extract",  # SPEC 6: each area crop is a new image for the point
-                            # matcher.  "shared" (issue 36, fusion/shared.py): a crop takes the
-                            # keypoints of its image's features, extracted once per image and
-                            # pyramid level and cached.  Measured (docs/performance.md): temple
-                            # DMESA+ALIKED-LG AUC@10 85.08 extract, 84.22 shared, 84.64 shared
-                            # with upsampled levels; a never-seen 1536x1024 Strecha pair 4.3 s
-                            # extract, 7.8 s shared (its 1280 px level costs more than two
-                            # 640 px crops); a seen pair the same (the whole-image LightGlue
-                            # dominates): "extract" stays the default
-    "shared_max_scale": 1.0,  # choice (issue 36): the finest pyramid level of shared crop
-                            # features, times the image's own resolution (1: never upsampled;
-                            # max_zoom still caps it)
+    "crop_features": "auto",  # choice (issue 36): "extract": each area crop is a new image for
+                            # the point matcher (SPEC 6); "shared": a crop takes the keypoints of
+                            # its image's features, extracted once per image and pyramid level
+                            # and cached (fusion/shared.py); "auto": the matcher's own
+                            # (PointMatcher.crop_features: "shared" for ALIKED+LightGlue, whose
+                            # extraction is the cost; "extract" for the XFeat family, whose
+                            # extraction is cheap and whose shared crops lost AUC@10 on indoor
+                            # and temple; docs/performance.md, "Per-image work once")
+    "shared_max_scale": 2.0,  # choice (issue 36): the finest pyramid level of shared crop
+                            # features, times the image's own resolution (max_zoom caps it too,
+                            # and fusion/shared.py's MAX_UPSAMPLED_PIXELS where it upsamples).
+                            # Temple, DMESA+ALIKED-LG AUC@10: 84.54 at 1, 85.34 at 2 (85.08
+                            # extracting each crop)
     "inside": "area",       # choice: keep matches inside the ORIGINAL area boxes ("area"; the
                             # reference code's reject_out_area_flag) or inside the crop windows ("crop")
     "max_areas": 2,         # choice: point-match at most this many area pairs (None: all); each crop
@@ -105,7 +106,8 @@ default_conf: Mapping[str, Any] = {
                             # images are one match (overlapping areas); the most confident stays; 0 = off
 }
 
-_CHOICES = {"fit": ("stretch", "pad"), "crop_features": ("shared", "extract"), "inside": ("area", "crop"), "collect": ("screened", "all"),
+_CHOICES = {"fit": ("stretch", "pad"), "crop_features": ("auto", "shared", "extract"),
+            "inside": ("area", "crop"), "collect": ("screened", "all"),
             "select_by": ("score", "support"),
             "consistency": ("global", "consensus", "median", "mean")}
 _AUTO = ("min_matches", "min_inliers")  # "auto" (gam.match_thresholds) or a whole number

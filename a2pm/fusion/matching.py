@@ -94,8 +94,12 @@ def _run_budgeted(matcher, pairs: list, budgets: list, batch_size: int) -> list[
 
 def uses_shared_features(matcher, conf: Mapping[str, Any]) -> bool:
     """Whether the crops of ``matcher`` take their image's shared features (setting
-    ``crop_features``; a matcher without per-image features always extracts per crop)."""
-    return conf["crop_features"] == "shared" and getattr(matcher, "per_image_features", False) \
+    ``crop_features``; ``"auto"``: the matcher's own ``crop_features``; a matcher without
+    per-image features always extracts per crop)."""
+    mode = conf["crop_features"]
+    if mode == "auto":
+        mode = getattr(matcher, "crop_features", "extract")
+    return mode == "shared" and getattr(matcher, "per_image_features", False) \
         and "max_keypoints" in matcher.conf
 
 

@@ -43,6 +43,12 @@ LEVEL_DENSITY = 3.0
 #: choice: the most keypoints one level is extracted with (memory: 32k ALIKED keypoints
 #: hold 16 MB of descriptors)
 MAX_LEVEL_KEYPOINTS = 32768
+#: choice (issue 36): the most pixels of a level above an image's own resolution.  A 640 x
+#: 480 image's 2x level (1.23 Mpx) is made for its small areas, as per-crop extraction zooms
+#: them up to ``max_zoom``; a 1296 x 968 photo's would be 5 Mpx (ALIKED: 4x its native
+#: extraction) for areas whose native pixels are already as many as a crop's: its crops take
+#: the native level
+MAX_UPSAMPLED_PIXELS = 1.3e6
 #: the keys a feature dict may rank its keypoints by, best first (ALIKED's, XFeat's)
 _SCORE_KEYS = ("keypoint_scores", "scores")
 
@@ -50,9 +56,14 @@ _SCORE_KEYS = ("keypoint_scores", "scores")
 def level_sides(shape, size: int, max_scale: float) -> list[int]:
     """The longer sides of an image's pyramid levels: ``size * 2**k`` while at most
     ``max_scale`` times the image's longer side, then that cap where it is over 1.25x the
-    last; ``[size]`` at least."""
-    longer = max(shape[:2])
-    limit = int(round(longer * float(max_scale)))
+    last; ``[size]`` at least.  Above the image's own resolution the cap is lowered so that
+    a level holds at most :data:`MAX_UPSAMPLED_PIXELS` (never below the image's own)."""
+    h, w = shape[:2]
+    longer = max(h, w)
+    cap = float(max_scale)
+    if cap > 1.0:
+        cap = max(1.0, min(cap, math.sqrt(MAX_UPSAMPLED_PIXELS / (h * w))))
+    limit = int(round(longer * cap))
     sides = [int(size)]
     while sides[-1] * 2 <= limit:
         sides.append(sides[-1] * 2)

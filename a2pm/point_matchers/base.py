@@ -109,6 +109,10 @@ class PointMatcher:
     #: whether the pair step's cost grows with the square of ``max_keypoints`` (LightGlue's
     #: attention): the fusion then gives area crops a smaller budget (``crop_keypoints``)
     quadratic_in_keypoints: ClassVar[bool] = False
+    #: how the fusion's area crops get their features with ``crop_features="auto"``:
+    #: "extract" (each crop a new image) or "shared" (the keypoints of the image's own
+    #: features inside the crop, a2pm.fusion.shared)
+    crop_features: ClassVar[str] = "extract"
 
     def __init__(self, conf: Mapping[str, Any] | None = None, device: str | torch.device = "auto",
                  cache=None):

@@ -53,6 +53,9 @@ class XFeatLighterGlueMatcher(PointMatcher):
 class AlikedLightGlueMatcher(PointMatcher):
     name = "aliked_lightglue"
     quadratic_in_keypoints = True
+    #: issue 36: ALIKED's extraction is most of a crop's cost (0.56 s a 640 px crop on one
+    #: core); DMESA's AUC@10 with shared crops against per-crop extraction: docs/performance.md
+    crop_features = "shared"
     #: 2: ALIKED channels-last on the CPU (the same keypoints within float rounding, a few
     #: near the top-k cut swapped), so features of the NCHW model are not mixed in
     features_version = "2"

@@ -33,8 +33,11 @@ def strecha(data_dir):
 def test_levels_double_from_the_whole_image_size_up_to_the_cap():
     assert level_sides((480, 640), 640, 1.0) == [640]             # native already
     assert level_sides((1024, 1536), 640, 1.0) == [640, 1280]     # never upsampled
-    assert level_sides((1024, 1536), 640, 2.0) == [640, 1280, 2560]
+    assert level_sides((480, 640), 640, 2.0) == [640, 1280]       # upsampled: 1.23 Mpx
     assert level_sides((360, 540), 640, 2.0) == [640, 1080]       # the cap, 1.7x the last
+    # a photo's upsampled levels would be too large: the native one is the finest
+    assert level_sides((1024, 1536), 640, 2.0) == [640, 1280]
+    assert level_sides((968, 1296), 640, 2.0) == [640, 1280]
     assert level_sides((1024, 1400), 640, 1.0) == [640, 1280]     # 1400: under 1.25 x 1280
     assert level_sides((100, 120), 640, 1.0) == [640]             # the whole image's, always
     # a crop's zoom picks the level nearest in ratio: 1536 px long, zoom 0.42 -> 640 px
@@ -158,3 +161,15 @@ def test_cached_levels_of_an_older_extraction_version_are_recomputed(tmp_path, s
     fresh = match_area_pairs_detailed(newer, a, b, boxes, size=640, conf=conf)[0].matches
     assert counted(newer, "extractions") >= 2 and counted(newer, "hits") == 0
     assert np.array_equal(fresh.points0, old.points0)  # the same code: the same matches
+
+
+def test_auto_crop_features_are_the_matchers_own():
+    from a2pm.fusion.matching import uses_shared_features
+    conf = make_conf(None)
+    assert conf["crop_features"] == "auto"
+    assert uses_shared_features(get_matcher("aliked_lightglue"), conf)
+    for name in ("xfeat", "xfeat_star", "xfeat_lighterglue", "sift"):
+        assert not uses_shared_features(get_matcher(name), conf), name
+        assert uses_shared_features(get_matcher(name), make_conf({"crop_features": "shared"}))
+    assert not uses_shared_features(get_matcher("aliked_lightglue"),
+                                    make_conf({"crop_features": "extract"}))
