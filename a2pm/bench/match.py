@@ -91,6 +91,8 @@ def bench_match(data: str, matcher: str = "xfeat_star", area: str = "dmesa", siz
     if whole_too:
         calls["whole_budget"] = bench.a2pm("whole_budget",
                                            {**routes[modes[0]], "crop_keypoints": None})
+    confs = [routes[m] for m in modes] + (
+        [{**routes[modes[0]], "crop_keypoints": None}] if whole_too else [])
     for a, b in images[:1]:  # models loaded (not timed), then a fresh cache
         match_whole(pm, a, b, size)
         for call in calls.values():
@@ -104,7 +106,7 @@ def bench_match(data: str, matcher: str = "xfeat_star", area: str = "dmesa", siz
         for name, call in calls.items():
             # every image's own products, no pair's matches (a route must not find the
             # whole-image matches another route made of the same pair)
-            bench.fresh([routes[m] for m in modes])
+            bench.fresh(confs)
             per_image = bench.cache_bytes_per_image()
             for a, b in images:
                 seen[name].append(bench.timed(call, a, b, "seen"))

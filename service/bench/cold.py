@@ -80,7 +80,10 @@ def _servers(stack, root: Path, env: dict, workers: int) -> dict:
     from ..launch import ServerProcess
     extra = {"split": {}, "unsplit": {"A2PM_PREPARE_SPLIT": "0"}, "plain": {"A2PM_AREA": "none"},
              "sift": {"A2PM_AREA": "none", "A2PM_MATCHER": "sift"}}
-    servers = {name: ServerProcess(workers=workers, log_path=root / f"{name}.log",
+    # the SIFT server on one worker: a plain request is one match job on one worker either
+    # way, and its models are not loaded twice beside the three others' (memory)
+    servers = {name: ServerProcess(workers=1 if name == "sift" else workers,
+                                   log_path=root / f"{name}.log",
                                    env={**env, **more, "A2PM_CACHE_DIR": str(root / name)})
                for name, more in extra.items()}
     t0 = time.perf_counter()
