@@ -32,22 +32,30 @@ def files(synthetic_pair):
     return {"image0": ("a.png", png(a)), "image1": ("b.png", png(b))}
 
 
-@pytest.fixture(scope="module")
-def big_files():
-    a = texture(720, 960, seed=3)
+def new_big_files(seed: int) -> dict:
+    """A large pair of its own: the service caches a pair's matches, so a request meant to
+    keep a worker busy must bring images it has not seen."""
+    a = texture(720, 960, seed=seed)
     b = cv2.warpAffine(a, cv2.getRotationMatrix2D((480, 360), 3.0, 1.0), (960, 720))
     return {"image0": ("a.png", png(a)), "image1": ("b.png", png(b))}
+
+
+@pytest.fixture(scope="module")
+def big_files():
+    return new_big_files(3)
 
 
 def workers(server) -> list[dict]:
     return httpx.get(server.url + "/v1/info", timeout=30).json()["workers"]
 
 
-def test_eight_parallel_requests_all_answered_the_refused_with_retry_after(server, big_files):
+def test_eight_parallel_requests_all_answered_the_refused_with_retry_after(server):
     # one burst proves both: capacity 2 + queue 2 serve at least 2, the rest are refused
     # with 503 overloaded and a Retry-After
-    def one(_):
-        return httpx.post(server.url + "/v1/match", files=big_files, data={"options": SLOW},
+    bursts = [new_big_files(200 + i) for i in range(8)]  # none answered from the cache
+
+    def one(i):
+        return httpx.post(server.url + "/v1/match", files=bursts[i], data={"options": SLOW},
                           timeout=120)
     t0 = time.monotonic()
     with ThreadPoolExecutor(8) as ex:
@@ -78,7 +86,8 @@ def test_killed_worker_fails_only_its_request_and_is_replaced(server, files, big
     results = {}
 
     def slow(name):
-        results[name] = httpx.post(server.url + "/v1/match", files=big_files,
+        results[name] = httpx.post(server.url + "/v1/match",
+                                   files=new_big_files(101 if name == "victim" else 102),
                                    data={"options": SLOW}, timeout=120)
     victim = threading.Thread(target=slow, args=("victim",))
     victim.start()
@@ -110,12 +119,12 @@ def test_killed_worker_fails_only_its_request_and_is_replaced(server, files, big
     assert "a2pm_worker_restarts_total 1.0" in metrics
 
 
-def test_shutdown_drains_in_flight_requests(server, big_files):
+def test_shutdown_drains_in_flight_requests(server):
     pool_only(server)
     results = {}
 
     def slow():
-        results["r"] = httpx.post(server.url + "/v1/match", files=big_files,
+        results["r"] = httpx.post(server.url + "/v1/match", files=new_big_files(103),
                                   data={"options": SLOW}, timeout=120)
     t = threading.Thread(target=slow)
     t.start()
