@@ -261,8 +261,9 @@ class Pipeline:
         segmentation and area graph, the area matcher's per-image products and, for a
         sparse matcher, its whole-image features at ``size`` (default: this pipeline's
         matcher and size) and, where the fusion's crops take shared features
-        (``fusion_conf``'s ``crop_features``), the pyramid levels they take them from.  Returns which were already cached; ``timings`` (a dict) gets
-        the seconds per stage."""
+        (``fusion_conf``'s ``crop_features``), the pyramid levels they take them from.
+        Returns which were already cached; ``timings`` (a dict) gets the seconds per
+        stage."""
         area = self.conf["area"] if area is None else area
         _check_area(area, allow_auto=True)
         area = "none" if area == "auto" else area  # "auto" segments a pair's images lazily
@@ -316,7 +317,7 @@ class Pipeline:
                 am.prepare(image)
         with timer("point_matching"):
             hit = pm.prepare(resize_longer(image, size)[0]).get("features")
-            if am is not None and fusion is not None and uses_shared_features(pm, fusion.conf):
+            if fusion is not None and uses_shared_features(pm, fusion.conf):
                 ImageLevels(pm, image, size, fusion.conf).prepare()  # the crops' features
         return graph, timer, hit
 

@@ -6,12 +6,15 @@ six times, and again for every pair the image is in.  With ``crop_features="shar
 image is extracted once per matcher and pyramid level, cached by content like its
 segmentation, and a crop takes the keypoints of the level nearest its own zoom that fall
 inside its window (its budget, best scores first), moved into the window's frame; the
-pair step (LightGlue, LighterGlue, mutual nearest neighbours) then runs on those subsets.
+pair step (LightGlue, LighterGlue, mutual nearest neighbours) then runs on those subsets,
+and each crop pair's matches are cached like a pair's.  ``crop_features="auto"`` (the
+default) takes the matcher's own choice (``PointMatcher.crop_features``: shared for
+ALIKED+LightGlue, per-crop extraction for the XFeat family; docs/performance.md).
 
 The levels: the image at longer side ``size * 2**k`` for k = 0, 1, ... while that is at
-most ``shared_max_scale`` (and ``max_zoom``) times its own longer side (k = 0 always: the
-whole-image match's input).
-A level holds as many keypoints as a full-size area crop would per pixel, times
+most ``shared_max_scale`` (and ``max_zoom``) times its own longer side, upsampled levels
+within :data:`MAX_UPSAMPLED_PIXELS` (k = 0 always: the whole-image match's input).  A level
+holds as many keypoints as a full-size area crop would per pixel, times
 :data:`LEVEL_DENSITY`, and never fewer than the matcher's own ``max_keypoints`` (so level
 0 is plain matching's cached features whenever that is enough).  Levels are extracted
 when a crop first needs them (``Pipeline.prepare`` asks for them ahead).
