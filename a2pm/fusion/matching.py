@@ -18,8 +18,8 @@ from .shared import ImageLevels, match_shared
 
 log = logging.getLogger(__name__)
 
-__all__ = ["AreaPairMatches", "crop_budget", "uses_shared_features", "match_area_pairs", "match_area_pairs_detailed",
-           "match_global"]
+__all__ = ["AreaPairMatches", "crop_budget", "uses_shared_features", "match_area_pairs",
+           "match_area_pairs_detailed", "match_global"]
 
 
 @dataclass(frozen=True)

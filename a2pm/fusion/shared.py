@@ -22,17 +22,15 @@ when a crop first needs them (``Pipeline.prepare`` asks for them ahead).
 
 from __future__ import annotations
 
-import json
 import math
 from typing import Mapping, Sequence
 
 import numpy as np
 import torch
 
-from ..cache import content_key
 from ..image_io import resize_longer
 from ..parallel import both
-from ..point_matchers.base import PAIR_MATCHES_VERSION, Matches
+from ..point_matchers.base import Matches
 from .crop import Crop, CropGeometry, pm_input_size
 
 __all__ = ["ImageLevels", "level_sides", "nearest_level", "crop_features", "match_shared",
@@ -196,16 +194,12 @@ def match_shared(matcher, levels0: ImageLevels, levels1: ImageLevels,
             sub0 = crop_features(f0, s0, g0.window, budget)
             sub1 = crop_features(f1, s1, g1.window, budget)
             with torch.inference_mode():
-                m = matcher.match_features(sub0, sub1)
-            return {"points0": m.points0, "points1": m.points1, "confidence": m.confidence}
+                return matcher.match_features(sub0, sub1).as_dict()
         if matcher.cache.enabled:  # a crop pair matched before: its matches, from the cache
-            key = content_key(json.dumps([levels0.key(k0), g0.window, levels1.key(k1),
-                                          g1.window, budget]).encode(),
-                              f"crop_matches/{matcher.name}", dict(matcher.conf),
-                              f"{matcher.features_version}.{PAIR_MATCHES_VERSION}")
+            key = matcher.pair_key(levels0.key(k0), levels1.key(k1),
+                                   ("crops", list(g0.window), list(g1.window), budget))
             m, _ = matcher.cache.get_or_compute(key, compute)
         else:
             m = compute()
-        out.append((_shared_crop(g0, s0), _shared_crop(g1, s1),
-                    Matches(m["points0"], m["points1"], m["confidence"])))
+        out.append((_shared_crop(g0, s0), _shared_crop(g1, s1), Matches.from_dict(m)))
     return out

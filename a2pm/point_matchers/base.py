@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass
 from typing import Any, ClassVar, Mapping, Sequence
 
@@ -70,6 +71,14 @@ class Matches:
             return (p[:, 0] >= -0.5) & (p[:, 0] <= w - 0.5) & (p[:, 1] >= -0.5) & (p[:, 1] <= h - 0.5)
         keep = ok(self.points0, shape0) & ok(self.points1, shape1)
         return self if keep.all() else self.select(keep)
+
+    def as_dict(self) -> dict[str, np.ndarray]:
+        """The three arrays by name (what the cache keeps of a pair's matches)."""
+        return {"points0": self.points0, "points1": self.points1, "confidence": self.confidence}
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, np.ndarray]) -> "Matches":
+        return cls(d["points0"], d["points1"], d["confidence"])
 
     def top(self, n: int | None) -> "Matches":
         """The ``n`` most confident matches (all of them when ``n`` is None)."""
@@ -154,7 +163,7 @@ class PointMatcher:
         # read); the others' features come from (or go to) the cache, then are matched
         keys = both(lambda: [self._feature_key(pad_to(a, self.min_side)) for a, _ in pairs],
                     lambda: [self._feature_key(pad_to(b, self.min_side)) for _, b in pairs])
-        pair_keys = [self._pair_key(k0, k1) for k0, k1 in zip(*keys)]
+        pair_keys = [self.pair_key(k0, k1) for k0, k1 in zip(*keys)]
         found = [self.cache.get(key) for key in pair_keys]
         todo = [i for i, got in enumerate(found) if got is None]
         self.feature_stats["pair_hits"] += len(pairs) - len(todo)
@@ -163,17 +172,16 @@ class PointMatcher:
             lambda: [self.features(pairs[i][1], keys[1][i]) for i in todo])
         with torch.inference_mode():
             for i, f0, f1 in zip(todo, feats0, feats1):
-                m = self.match_features(f0, f1)
-                found[i] = self.cache.set(pair_keys[i], {
-                    "points0": m.points0, "points1": m.points1, "confidence": m.confidence})
-        return [Matches(m["points0"], m["points1"], m["confidence"]).inside(a.shape, b.shape)
-                for (a, b), m in zip(pairs, found)]
+                found[i] = self.cache.set(pair_keys[i], self.match_features(f0, f1).as_dict())
+        return [Matches.from_dict(m).inside(a.shape, b.shape) for (a, b), m in zip(pairs, found)]
 
-    def _pair_key(self, key0: str, key1: str) -> str:
-        """The cache key of the matches between the images of feature keys ``key0``, ``key1``
-        (in that order) with this matcher's conf."""
-        return content_key(f"{key0}/{key1}".encode(), f"pair_matches/{self.name}",
-                           dict(self.conf), f"{self.features_version}.{PAIR_MATCHES_VERSION}")
+    def pair_key(self, key0: str, key1: str, parts=()) -> str:
+        """The cache key of the matches between the features of keys ``key0`` and ``key1`` (in
+        that order) with this matcher's conf; ``parts``: what else selects them (JSON
+        values, e.g. the windows of two area crops taken from those features)."""
+        return content_key(json.dumps([key0, key1, *parts]).encode(),
+                           f"pair_matches/{self.name}", dict(self.conf),
+                           f"{self.features_version}.{PAIR_MATCHES_VERSION}")
 
     def features(self, image: np.ndarray, key: str | None = None) -> dict:
         """``extract(image)``, from the cache when it holds this image's features (an image
