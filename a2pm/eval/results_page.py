@@ -10,6 +10,7 @@ from pathlib import Path
 
 import torch
 
+from ..geometry import pose_auc
 from .report import format_table, summary_table
 
 __all__ = ["write_results_page", "render_results_page"]
@@ -86,9 +87,24 @@ def _versus_plain_table(results: list[dict]) -> str:
     return format_table(headers, rows, True) + "\n\n" + "; ".join(tally) + "."
 
 
+def _routed_gain(auto: dict, none: dict | None) -> tuple:
+    """AUC@10 of ``auto``'s answers on the pairs its rule sent to the areas, of plain's on the
+    same pairs, and their difference (what the area route gained there; the pairs it kept
+    plain are plain's answers); Nones where there is no such pair or no plain run."""
+    routed = {p["id"]: p["err_pose"] for p in auto["pairs"] if p.get("area_used", "none") != "none"}
+    if not routed or none is None:
+        return None, None, None
+    plain = {p["id"]: p["err_pose"] for p in none["pairs"] if p["id"] in routed}
+    if len(plain) != len(routed):
+        return None, None, None
+    a, b = (100.0 * pose_auc(list(errs.values()), (10,))[0] for errs in (routed, plain))
+    return a, b, a - b
+
+
 def _auto_table(results: list[dict]) -> str:
     """Per ``area="auto"`` run: AUC@10 beside plain's and DMESA's (same matcher, size,
-    estimator) and the share of pairs on which the rule ran the area stage."""
+    estimator), the share of pairs on which the rule ran the area stage, and on those pairs
+    auto's AUC@10 against plain's (:func:`_routed_gain`)."""
     def key(r):
         return Path(r["data"]).name, r["matcher"], r["size"], r.get("estimator", "opencv")
     by = {(key(r), r["area"]): r for r in results if r["kind"] == "pose"}
@@ -100,11 +116,11 @@ def _auto_table(results: list[dict]) -> str:
         auc = [x and x["summary"].get("auc10") for x in (none, dmesa, r)]
         best = max((a for a in auc[:2] if a is not None), default=None)
         rows.append([*k[:3], *auc, None if best is None else auc[2] - best,
-                     r["summary"].get("areas_share")])
+                     r["summary"].get("areas_share"), *_routed_gain(r, none)])
     if not rows:
         return ""
     headers = ["set", "matcher", "size", "none", "dmesa", "auto", "auto - best of both",
-               "areas share"]
+               "areas share", "areas' pairs: auto", "plain", "gain"]
     return format_table(headers, rows, True)
 
 
@@ -208,7 +224,9 @@ def render_results_page(results: list[dict], command: str, not_run: list[str] = 
         lines += ["## `area=\"auto\"`: the areas only where the whole-image match is weak", "",
                   "AUC@10 of plain (`none`), DMESA and `auto` with the same matcher; `areas "
                   "share`: the pairs on which the rule (`a2pm/auto_area.py`, README \"Defaults\") "
-                  "ran DMESA, the others answered with the whole-image match. Its time "
+                  "ran DMESA, the others answered with the whole-image match; `areas' pairs`: "
+                  "on the pairs the rule sent to the areas, auto's AUC@10 and plain's, and the "
+                  "gain of the area route there (the other pairs are plain's answers). Its time "
                   "against plain is `a2pm bench match --area auto`'s (both in one process; the "
                   "README gives it).", "", auto, ""]
     diagnostics = _diagnostics_table(results)

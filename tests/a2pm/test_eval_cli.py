@@ -294,3 +294,22 @@ def test_area_conf_is_a_json_object_of_the_area_matchers_settings(data_dir, tmp_
     assert "patch_features" in msg and "aliked" in msg
     assert "patch_featurez" in bad_run(tmp_path, capsys, *base, "--area-conf",
                                        '{"patch_featurez": "aliked"}')
+
+
+def test_the_auto_table_gives_the_area_routes_gain_on_its_own_pairs():
+    from a2pm.eval.results_page import _routed_gain
+    auto = {"pairs": [{"id": "a", "err_pose": 1.0, "area_used": "dmesa"},
+                      {"id": "b", "err_pose": 3.0, "area_used": "none"},
+                      {"id": "c", "err_pose": 2.0, "area_used": "dmesa"}]}
+    none = {"pairs": [{"id": "a", "err_pose": 5.0}, {"id": "b", "err_pose": 3.0},
+                      {"id": "c", "err_pose": 20.0}]}
+    from a2pm.geometry import pose_auc
+    routed, plain, gain = _routed_gain(auto, none)
+    # only a and c count (b was kept plain): auto's errors 1 and 2 degrees, plain's 5 and 20
+    assert routed == pytest.approx(100 * pose_auc([1.0, 2.0], (10,))[0]) == pytest.approx(90.0)
+    assert plain == pytest.approx(100 * pose_auc([5.0, 20.0], (10,))[0])
+    assert plain == pytest.approx(37.5) and gain == pytest.approx(52.5)
+    # no pair sent to the areas, or no plain run of them: nothing to say
+    kept = {"pairs": [{"id": "b", "err_pose": 3.0, "area_used": "none"}]}
+    assert _routed_gain(kept, none) == (None, None, None)
+    assert _routed_gain(auto, None) == (None, None, None)
