@@ -60,6 +60,7 @@ def bench_match(data: str, matcher: str = "xfeat_star", area: str = "dmesa", siz
     intrinsics are pose requests for plain and A2PM alike (``area="auto"`` reads the
     whole-image pose's rotation from them)."""
     from ..fusion import default_conf as fusion_defaults
+    from ..fusion.matching import crop_features_of
     from ..pipeline import match_whole
 
     pairs = [p for s in find_sets(data) for p in s.pairs][:limit]
@@ -79,20 +80,15 @@ def bench_match(data: str, matcher: str = "xfeat_star", area: str = "dmesa", siz
                  and crop_kp < pm.conf["max_keypoints"])
     mesa_conf = {} if mesa_similarity is None else {"similarity": mesa_similarity}
     area_conf = mesa_conf if area == "mesa" else None
-    default_mode = fusion_defaults["crop_features"]
-    if default_mode == "auto":
-        default_mode = pm.crop_features
-    modes = ([default_mode] if crop_features is None else
-             ["extract", "shared"] if crop_features == "both" else [crop_features])
+    modes = ([crop_features_of(pm, fusion_defaults["crop_features"])] if crop_features is None
+             else ["extract", "shared"] if crop_features == "both" else [crop_features])
     routes = {mode: {**fusion_conf, "crop_features": mode} for mode in modes}
+    if whole_too:
+        routes["whole_budget"] = {**routes[modes[0]], "crop_keypoints": None}
     bench = _Bench(device, images, intrinsics, matcher, area, size, area_conf)
     calls = {"plain": bench.plain,
-             **{mode: bench.a2pm(mode, conf) for mode, conf in routes.items()}}
-    if whole_too:
-        calls["whole_budget"] = bench.a2pm("whole_budget",
-                                           {**routes[modes[0]], "crop_keypoints": None})
-    confs = [routes[m] for m in modes] + (
-        [{**routes[modes[0]], "crop_keypoints": None}] if whole_too else [])
+             **{name: bench.a2pm(name, conf) for name, conf in routes.items()}}
+    confs = list(routes.values())
     for a, b in images[:1]:  # models loaded (not timed), then a fresh cache
         match_whole(pm, a, b, size)
         for call in calls.values():

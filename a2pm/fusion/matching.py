@@ -18,7 +18,8 @@ from .shared import ImageLevels, match_shared
 
 log = logging.getLogger(__name__)
 
-__all__ = ["AreaPairMatches", "crop_budget", "uses_shared_features", "match_area_pairs",
+__all__ = ["AreaPairMatches", "crop_budget", "crop_features_of", "uses_shared_features",
+           "match_area_pairs",
            "match_area_pairs_detailed", "match_global"]
 
 
@@ -92,15 +93,18 @@ def _run_budgeted(matcher, pairs: list, budgets: list, batch_size: int) -> list[
     return out
 
 
+def crop_features_of(matcher, mode: str) -> str:
+    """The crop route a ``crop_features`` setting means for ``matcher``: ``"auto"`` is the
+    matcher's own (``PointMatcher.crop_features``), the others themselves."""
+    return getattr(matcher, "crop_features", "extract") if mode == "auto" else mode
+
+
 def uses_shared_features(matcher, conf: Mapping[str, Any]) -> bool:
     """Whether the crops of ``matcher`` take their image's shared features (setting
-    ``crop_features``; ``"auto"``: the matcher's own ``crop_features``; a matcher without
-    per-image features always extracts per crop)."""
-    mode = conf["crop_features"]
-    if mode == "auto":
-        mode = getattr(matcher, "crop_features", "extract")
-    return mode == "shared" and getattr(matcher, "per_image_features", False) \
-        and "max_keypoints" in matcher.conf
+    ``crop_features``, :func:`crop_features_of`; a matcher without per-image features always
+    extracts per crop)."""
+    return crop_features_of(matcher, conf["crop_features"]) == "shared" \
+        and getattr(matcher, "per_image_features", False) and "max_keypoints" in matcher.conf
 
 
 def match_area_pairs_detailed(matcher, image0: np.ndarray, image1: np.ndarray, area_pairs: Any,
