@@ -10,8 +10,6 @@ beside the target, then a rename).
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from pathlib import Path
 
 import cv2
@@ -98,18 +96,6 @@ def result_document(result, image0: np.ndarray, image1: np.ndarray,
             "timings": {k: float(v) for k, v in result.timings.items()}}
 
 
-def _write_atomic(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def _positive(text: str) -> int:
     from .eval.cli import positive_int
     return positive_int(text)
@@ -168,7 +154,7 @@ def _match(args) -> int:
             close()
     doc = result_document(result, image0, image1, K0, K1)
     if args.json:
-        from .eval.cli import write_json_atomic
+        from .atomic import write_bytes_atomic, write_json_atomic
         write_json_atomic(args.json, doc)
     if viz is not None:
         picture = cv2.cvtColor(draw_match(image0, image1, result, max_lines=args.viz_lines,
@@ -179,7 +165,7 @@ def _match(args) -> int:
         ok, data = cv2.imencode(viz.suffix.lower(), picture, params)
         if not ok:
             raise InputError(f"--viz: cannot encode {viz}", field="viz")
-        _write_atomic(viz, data.tobytes())
+        write_bytes_atomic(viz, data.tobytes())
     summary = {"matches": doc["matches"]["count"], "inliers": doc["pose"]["n_inliers"],
                "pose": doc["pose"]["model"] if doc["pose"]["inlier_mask"] is not None else "none",
                "area": result.settings.get("area"), "area_used": result.area_used,

@@ -25,7 +25,7 @@ def register(commands, bench) -> None:
 # ------------------------------------------------------------------ a2pm bench match
 
 def cmd_bench_match(args) -> int:
-    from ..eval.cli import write_json_atomic
+    from ..atomic import write_json_atomic
     from ..eval.report import format_table
     from .match import bench_match
     out = bench_match(args.data, args.matcher, args.area, args.size, args.limit, args.device,
@@ -163,9 +163,8 @@ def _bench_segment(args) -> int:
                                conf=dict(args.settings) or None, progress=progress)
     print(format_report(report))
     if args.json:
-        out = Path(args.json)
-        out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_text(json.dumps(report, indent=2))
+        from ..atomic import write_json_atomic
+        write_json_atomic(args.json, report, indent=2)
     return 0
 
 
@@ -192,8 +191,8 @@ def _bench_pairs(args) -> int:
                       max_keypoints=args.max_keypoints, limit=args.limit, device=args.device)
     text = json.dumps(out, indent=1)
     if args.json:
-        from ..sfm._io import atomic_write_text
-        atomic_write_text(Path(args.json), text + "\n")
+        from ..atomic import write_text_atomic
+        write_text_atomic(Path(args.json), text + "\n")
     print(text)
     return 0
 

@@ -237,7 +237,8 @@ def bench_localize(map_path, queries, cameras: Sequence | None, conf: Mapping | 
                      "cam_from_world": r["cam_from_world"],
                      "timings": r["timings"], **versus})
     if details:
-        Path(details).write_text("".join(json.dumps(x) + "\n" for x in rows), encoding="utf-8")
+        from ..atomic import write_text_atomic
+        write_text_atomic(details, "".join(json.dumps(x) + "\n" for x in rows))
     if sweep:
         _sweep(loc, prepared, aligned, arbitrary_scale, sweep)
     good, pos, rot = _medians(rows)
@@ -313,8 +314,8 @@ def _sweep(loc, prepared, aligned, arbitrary_scale: bool, sweep: Mapping) -> Non
                                 "rotation_error_median_deg": rot,
                                 "correspondences_median": float(np.median(corr)),
                                 "inliers_median": float(np.median(inl))})
-    from ..sfm._io import atomic_write_text
-    atomic_write_text(Path(sweep["json"]), json.dumps(out, indent=1) + "\n")
+    from ..atomic import write_text_atomic
+    write_text_atomic(Path(sweep["json"]), json.dumps(out, indent=1) + "\n")
 
 
 def bench_retrieval(sizes: Sequence[int] = (1000, 10_000, 100_000), dim: int = 1024,

@@ -4,11 +4,10 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
-import tempfile
 from pathlib import Path
 
+from ..atomic import write_json_atomic
 from ..auto_area import make_auto_conf, parse_auto_conf
 from ..errors import ConfigError
 from ..geometry import ESTIMATORS
@@ -16,7 +15,7 @@ from ..point_matchers import available_matchers, get_matcher
 from .datasets import find_sets
 from .report import pairs_table, summary_table
 from .results_page import write_results_page
-from .runner import AREA_METHODS, check_eval_args, evaluate_set, json_safe
+from .runner import AREA_METHODS, check_eval_args, evaluate_set
 
 __all__ = ["register", "write_json_atomic"]
 
@@ -39,21 +38,6 @@ def json_object(text: str) -> dict:
     if not isinstance(value, dict):
         raise argparse.ArgumentTypeError("must be a JSON object, e.g. '{\"key\": 1}'")
     return value
-
-
-def write_json_atomic(path: str | Path, document) -> None:
-    """Write strict JSON (no NaN/Infinity) through a temporary file and a rename."""
-    path = Path(path)
-    text = json.dumps(json_safe(document), indent=1, allow_nan=False)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text + "\n")
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def _matcher_conf(args) -> dict:

@@ -9,7 +9,6 @@ untimed pair), so that it measures the method, not the disk.
 
 from __future__ import annotations
 
-import math
 import time
 import cv2
 import numpy as np
@@ -22,7 +21,7 @@ from ..point_matchers import PointMatcher
 from .datasets import EvalSet, Pair
 from .metrics import area_metrics, pair_metrics, summarize
 
-__all__ = ["AREA_METHODS", "evaluate_set", "json_safe"]
+__all__ = ["AREA_METHODS", "evaluate_set"]
 
 #: area methods the evaluation accepts
 AREA_METHODS = ("none", "dmesa", "mesa", "auto")
@@ -52,19 +51,6 @@ def _load_depth(pair: Pair) -> np.ndarray | None:
     if depth is None or depth.ndim != 2:
         raise DataError(f"pair {pair.id}: cannot read depth map {pair.depth0}", field="depth0")
     return depth
-
-
-def json_safe(value):
-    """Replace non-finite floats by None, recursively (strict JSON has no Infinity)."""
-    if isinstance(value, float):
-        return value if math.isfinite(value) else None
-    if isinstance(value, dict):
-        return {k: json_safe(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [json_safe(v) for v in value]
-    if isinstance(value, np.generic):
-        return json_safe(value.item())
-    return value
 
 
 def evaluate_set(evalset: EvalSet, matcher: PointMatcher, size: int = 640, area: str = "none",

@@ -64,7 +64,7 @@ def _normalise(info: tarfile.TarInfo) -> tarfile.TarInfo:
 def pack(map_dir: str | os.PathLike, out: str | os.PathLike | None = None) -> Path:
     """Check the map (every sha256, no file outside the manifest) and write it as a tar.gz
     (default ``MAP.tar.gz`` beside it), atomically.  Returns the archive's path."""
-    from ..sfm._io import atomic_path
+    from ..atomic import atomic_path
     map_dir = Path(map_dir)
     manifest = verify(map_dir, checksums=True, exact=True)
     out = Path(out) if out is not None else map_dir.with_name(map_dir.name + ".tar.gz")

@@ -163,8 +163,8 @@ def _localize(args) -> int:
 def write_json(path, out) -> None:
     text = json.dumps(out, indent=1)
     if path:
-        from ..sfm._io import atomic_write_text
-        atomic_write_text(Path(path), text + "\n")
+        from ..atomic import write_text_atomic
+        write_text_atomic(Path(path), text + "\n")
     print(text)
 
 

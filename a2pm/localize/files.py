@@ -132,7 +132,7 @@ class ResultsWriter:
     """Appends results lines to ``path``; ``done`` holds the names already there."""
 
     def __init__(self, path: str | os.PathLike):
-        from ..sfm._io import atomic_write_text
+        from ..atomic import write_text_atomic
         self.path = Path(path)
         if self.path.exists() and not self.path.is_file():
             raise InputError(f"--out: {self.path} is not a file", field="out")
@@ -140,7 +140,7 @@ class ResultsWriter:
         kept = [line for line in _complete_lines(text) if len(line.split()) == 8]
         self.done = {line.split()[0] for line in kept}
         if text and text != "".join(f"{line}\n" for line in kept):
-            atomic_write_text(self.path, "".join(f"{line}\n" for line in kept))
+            write_text_atomic(self.path, "".join(f"{line}\n" for line in kept))
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._f = open(self.path, "a", encoding="utf-8")
 

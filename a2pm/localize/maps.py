@@ -257,7 +257,7 @@ def build(images: str | os.PathLike, out: str | os.PathLike,
     database images' features, so localizing with the map's matcher extracts nothing)."""
     from ..sfm import pairs as pairs_step
     from ..sfm import reconstruction
-    from ..sfm._io import atomic_path
+    from ..atomic import atomic_path
     from ..sfm.match import check_options
     from ..sfm.run import match_pairs
 
@@ -419,7 +419,7 @@ def import_model(model: str | os.PathLike | Sequence[str | os.PathLike],
     matcher_conf, size).  Returns :func:`info` of the new map."""
     import pycolmap
 
-    from ..sfm._io import atomic_path
+    from ..atomic import atomic_path
     conf = _conf(conf)
     images, out = Path(images), Path(out)
     _claim(out, overwrite)

@@ -62,7 +62,7 @@ def write_query(out_dir: str | os.PathLike, query: str, query_image: np.ndarray,
     """Write :func:`draw_query`'s pictures of ``query`` under ``out_dir``; their paths."""
     import cv2
 
-    from ..sfm._io import atomic_path
+    from ..atomic import atomic_path
     paths = []
     for rank, name, picture in draw_query(query_image, result, results, map):
         path = picture_path(out_dir, query, rank, name)

@@ -88,10 +88,10 @@ def _areas(args) -> int:
           + ", ".join(f"L{lv} {n}" for lv, n in counts.items())
           + f"; {len(graph.inclusion)} inclusion, {len(graph.adjacency)} adjacency edges")
     if args.json:
-        out = Path(args.json)
-        out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_text(json.dumps({"segmentation": seg.to_dict(), "segmenter":
-                                   segmenter.describe(), "graph": graph.to_dict()}, indent=1))
+        from ..atomic import write_json_atomic
+        write_json_atomic(args.json, {"segmentation": seg.to_dict(),
+                                      "segmenter": segmenter.describe(),
+                                      "graph": graph.to_dict()})
     if args.viz:
         out = Path(args.viz)
         if out.suffix.lower() not in (".png", ".jpg", ".jpeg", ".webp", ".bmp"):

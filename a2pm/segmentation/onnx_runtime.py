@@ -27,7 +27,6 @@ import hashlib
 import io
 import logging
 import os
-import tempfile
 import threading
 import warnings
 from pathlib import Path
@@ -36,6 +35,7 @@ from typing import Callable, Sequence
 import numpy as np
 import torch
 
+from ..atomic import write_bytes_atomic
 from ..errors import ConfigError
 from .decoder import DecoderContext, FastMaskDecoder
 from .encoder import encode_tinyvit
@@ -112,12 +112,8 @@ class OnnxGraph:
         self.exported = True
         data = buf.getvalue()
         try:
-            path.parent.mkdir(parents=True, exist_ok=True)
-            fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".tmp-", suffix=".onnx")
-            with os.fdopen(fd, "wb") as f:
-                f.write(data)
-            os.chmod(tmp, 0o644)  # mkstemp's 0600 would hide it from other users' workers
-            os.replace(tmp, path)
+            # 0644: a temporary file's 0600 would hide it from other users' workers
+            write_bytes_atomic(path, data, mode=0o644)
             logger.info("exported %s to %s (%d bytes)", self.name, path, len(data))
         except OSError as exc:
             logger.warning("cannot store %s in %s (%s); keeping it in memory", self.name,

@@ -1,70 +1,38 @@
-"""Files of an SfM folder: atomic writes, the cameras file, the per-pair match store.
+"""Files of an SfM folder: the cameras file, the per-pair match store, the settings.
 
-Everything a2pm writes into ``OUT_DIR`` goes to a temporary name beside its
-target first and is renamed into place (``os.replace`` is atomic on one file
-system), so a killed run leaves finished files and no half-written one.
+Everything a2pm writes into ``OUT_DIR`` goes through :mod:`a2pm.atomic` (a
+temporary name beside its target, flushed, then renamed into place), so a killed
+run leaves finished files and no half-written one.
 """
 
 from __future__ import annotations
 
-import contextlib
 import hashlib
 import json
 import os
 import shutil
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterator, Mapping
+from typing import Mapping
 
 import numpy as np
 
+from ..atomic import atomic_path, write_text_atomic
 from ..errors import ConfigError, InputError
 from ..geometry import check_intrinsics
 
-__all__ = ["atomic_write_text", "atomic_path", "write_pairs_file", "Camera", "read_cameras",
+__all__ = ["write_pairs_file", "Camera", "read_cameras",
            "read_camera_lines", "PairRecord",
            "PairStore", "check_settings", "OUTPUTS"]
-
-TMP_PREFIX = ".tmp-"
 
 #: what a2pm writes into OUT_DIR besides settings.json (``--overwrite`` removes these)
 OUTPUTS = ("pairs", "pairs.txt", "database.db", "features.h5", "matches.h5", "model",
            "summary.json")
 
 
-@contextlib.contextmanager
-def atomic_path(target: str | os.PathLike, suffix: str = "") -> Iterator[Path]:
-    """A temporary path beside ``target``; renamed onto it when the block ends without error,
-    removed otherwise.  Works for a file or a folder written at that path."""
-    target = Path(target)
-    target.parent.mkdir(parents=True, exist_ok=True)
-    fd, name = tempfile.mkstemp(prefix=TMP_PREFIX + target.name + ".", suffix=suffix,
-                                dir=target.parent)
-    os.close(fd)
-    tmp = Path(name)
-    tmp.unlink()  # the writer creates it (some libraries refuse an existing file)
-    try:
-        yield tmp
-        if target.is_dir() and not target.is_symlink():
-            shutil.rmtree(target)
-        os.replace(tmp, target)
-    finally:
-        if tmp.is_dir():
-            shutil.rmtree(tmp, ignore_errors=True)
-        elif tmp.exists():
-            tmp.unlink()
-
-
-def atomic_write_text(path: str | os.PathLike, text: str) -> Path:
-    with atomic_path(path) as tmp:
-        tmp.write_text(text, encoding="utf-8")
-    return Path(path)
-
-
 def write_pairs_file(path: str | os.PathLike, pairs) -> Path:
     """A pairs file as hloc and COLMAP read it: one ``name0 name1`` a line."""
-    return atomic_write_text(path, "".join(f"{a} {b}\n" for a, b in pairs))
+    return write_text_atomic(path, "".join(f"{a} {b}\n" for a, b in pairs))
 
 
 # ----------------------------------------------------------------------------- cameras
@@ -247,4 +215,4 @@ def check_settings(out_dir: Path, settings: dict, overwrite: bool) -> None:
             shutil.rmtree(p) if p.is_dir() else p.unlink()
         PairStore(out_dir).clear()
     out_dir.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(path, json.dumps(settings, indent=1, sort_keys=True) + "\n")
+    write_text_atomic(path, json.dumps(settings, indent=1, sort_keys=True) + "\n")

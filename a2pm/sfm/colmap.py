@@ -19,7 +19,8 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
-from ._io import Camera, PairRecord, atomic_path
+from ..atomic import atomic_path
+from ._io import Camera, PairRecord
 from .merge import Merged
 
 __all__ = ["write_database", "camera_groups"]

@@ -18,7 +18,7 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
-from ._io import atomic_path
+from ..atomic import atomic_path
 from .merge import Merged
 
 __all__ = ["names_to_pair", "write_features", "write_matches", "read_features", "read_matches"]

@@ -22,7 +22,8 @@ import numpy as np
 from ..config import merge_conf
 from ..errors import ConfigError
 from ..geometry import rotation_error_deg
-from ._io import TMP_PREFIX, Camera, atomic_path, atomic_write_text
+from ..atomic import TMP_PREFIX, atomic_path, write_text_atomic
+from ._io import Camera
 
 __all__ = ["default_conf", "main", "check_conf", "map_database", "incremental_mapping",
            "global_mapping", "umeyama", "summarize", "SUMMARY_KEYS", "METHODS", "GLOBAL_OPTIONS"]
@@ -266,4 +267,4 @@ def incremental_mapping(conf: Mapping | None, out_dir: str | os.PathLike,
 
 
 def write_summary(out_dir: Path, summary: dict) -> None:
-    atomic_write_text(Path(out_dir) / "summary.json", json.dumps(summary, indent=1) + "\n")
+    write_text_atomic(Path(out_dir) / "summary.json", json.dumps(summary, indent=1) + "\n")

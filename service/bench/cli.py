@@ -57,7 +57,7 @@ def cmd_bench_service(args) -> int:
                             area=args.area, matcher=args.matcher, size=args.size)
     print_report(out)
     if args.json:
-        from a2pm.eval.cli import write_json_atomic
+        from a2pm.atomic import write_json_atomic
         write_json_atomic(args.json, out)
     return 0
 
@@ -66,7 +66,7 @@ def _write(out: dict, path: str | None) -> None:
     print(json.dumps({k: v for k, v in out.items() if k not in ("by_kind", "rss_start", "rss_end")},
                      indent=1))
     if path:
-        from a2pm.eval.cli import write_json_atomic
+        from a2pm.atomic import write_json_atomic
         write_json_atomic(path, out)
 
 
