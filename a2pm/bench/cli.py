@@ -1,8 +1,8 @@
-"""``a2pm bench match``, ``segment``, ``pairs``, ``localize`` and ``retrieval``: the library's
-benchmarks on the command line (registered through a2pm.cli.COMMAND_MODULES).
+"""``a2pm bench match``, ``segment``, ``pairs``, ``localize``, ``retrieval`` and ``sfm``: the
+library's benchmarks on the command line (registered through a2pm.cli.COMMAND_MODULES).
 
-The benchmarks themselves (:mod:`.match`, :mod:`.segment`, :mod:`.pairs`) are imported
-only when their command runs.
+The benchmarks themselves (:mod:`.match`, :mod:`.segment`, :mod:`.pairs`, :mod:`.sfm`) are
+imported only when their command runs.
 """
 
 from __future__ import annotations
@@ -20,6 +20,7 @@ def register(commands, bench) -> None:
     _register_segment(bench)
     _register_pairs(bench)
     _register_localize(bench)
+    _register_sfm(bench)
 
 
 # ------------------------------------------------------------------ a2pm bench match
@@ -265,3 +266,81 @@ def _register_localize(bench) -> None:
     p.add_argument("--k", type=int, default=5)
     p.add_argument("--json", metavar="OUT")
     p.set_defaults(func=_bench_retrieval)
+
+
+# ------------------------------------------------------------------ a2pm bench sfm
+
+def _register_sfm(bench) -> None:
+    from ..eval.cli import positive_int
+    from ..sfm.run import default_conf, presets
+    p = bench.add_parser("sfm", help="a2pm's SfM against COLMAP's SIFT pipeline (same pairs, "
+                                     "same mapper) on sets with ground truth")
+    p.add_argument("--data", required=True, nargs="+", metavar="DIR",
+                   help="set folders, each with images/ and cameras.jsonl (K, R, t)")
+    from ..sfm.cli import pair_source_flags
+    pair_source_flags(p)
+    p.add_argument("--preset", default="default", choices=list(presets),
+                   help="a2pm's named settings (a2pm.sfm.presets)")
+    p.add_argument("--matcher", help=f"point matcher (default {default_conf['matcher']})")
+    p.add_argument("--area", help=f"area method (default {default_conf['area']})")
+    p.add_argument("--size", type=positive_int,
+                   help=f"a2pm's matching size, longer side (default {default_conf['size']})")
+    p.add_argument("--max-keypoints", type=positive_int, metavar="N",
+                   help="the point matcher's keypoints per image")
+    p.add_argument("--work", metavar="DIR",
+                   help="keep the run folders here (default: a temporary folder, removed)")
+    p.add_argument("--json", metavar="OUT", help="also write the result here")
+    p.add_argument("--no-progress", action="store_true", help="no progress lines")
+    p.set_defaults(func=_bench_sfm)
+
+
+def _bench_sfm(args) -> int:
+    from ..atomic import write_json_atomic
+    from ..eval.report import format_table
+    from ..sfm.run import resolve_conf
+    from .sfm import bench_sfm
+
+    conf = resolve_conf(args.preset, matcher=args.matcher, area=args.area, size=args.size)
+    if args.max_keypoints is not None:
+        conf = resolve_conf(conf, matcher_conf={**conf["matcher_conf"],
+                                                "max_keypoints": args.max_keypoints})
+    pair_kw = {"exhaustive": args.exhaustive, "sequential": args.sequential,
+               "pairs": args.pairs, "retrieval": args.retrieval}
+    out = bench_sfm(args.data, conf=conf, pair_kw=pair_kw, work=args.work,
+                    progress=not args.no_progress)
+
+    def num(value, digits):  # fixed decimals (format_table's 2 would hide millimetres)
+        return None if value is None else f"{value:.{digits}f}"
+
+    def count(value):  # a set's counts are whole, the mean row's need not be
+        return None if value is None else str(value) if isinstance(value, int) else f"{value:.1f}"
+
+    def row(label, name, side, ratio):
+        st = side["stages"]
+        a2pm = name == "a2pm"
+        return [label, "a2pm" if a2pm else "COLMAP",
+                f"{count(side['n_registered'])} / {count(side['n_images'])}",
+                count(side["n_models"]), count(side["n_points3d"]),
+                num(side["position_error_median"], 4), num(side["position_error_pct"], 3),
+                num(side["rotation_error_median_deg"], 3), num(st.get("extraction"), 1),
+                num(st["matching"], 1), num(st.get("export"), 1), num(st["mapping"], 1),
+                num(side["seconds"], 1), num(ratio["seconds"], 2) if a2pm else None,
+                num(ratio["position_error"], 2) if a2pm else None]
+    sides = ("a2pm", "colmap")
+    rows = [row(r["set"], side, r[side], r["ratio"]) for r in out["sets"] for side in sides]
+    if "mean" in out:
+        rows += [row("mean", side, out["mean"][side], out["mean"]["ratio"]) for side in sides]
+    print(f"a2pm: {conf['matcher']}, area {conf['area']}, size {conf['size']}, "
+          f"{conf['matcher_conf']}; pairs {out['pairs']}")
+    print(format_table(["set", "side", "registered", "models", "3D points", "pos. err. m",
+                        "% extent", "rot. err. deg", "extraction s", "matching s", "export s",
+                        "mapping s", "total s", "x COLMAP s", "x COLMAP err"], rows))
+    for r in out["sets"]:
+        if not r["colmap"]["same_pairs"]:
+            print(f"{r['set']}: COLMAP's database holds other pairs than a2pm's "
+                  f"({r['colmap']['n_pairs_matched']} against {r['a2pm']['n_pairs_matched']})")
+    print("extraction: a2pm's per-image step (with the models' loading), COLMAP's SIFT; "
+          "errors: medians after a similarity fit to the truth")
+    if args.json:
+        write_json_atomic(args.json, out)
+    return 0

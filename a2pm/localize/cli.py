@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import argparse
 import json
 import sys
 from pathlib import Path
@@ -49,8 +50,10 @@ def _build(args) -> int:
         raise InputError("--max-keypoints must be positive", field="max_keypoints")
     out = build(args.images, args.out, cameras=args.cameras, conf=_map_conf(args),
                 subset=args.subset, pairs=args.pairs, sequential=args.sequential,
-                retrieval_pairs=args.retrieval_pairs, work=args.work, pipeline=pipeline(args),
-                overwrite=args.overwrite, progress=not args.no_progress)
+                retrieval_pairs=args.retrieval, exhaustive=args.exhaustive, work=args.work,
+                pipeline=pipeline(args), overwrite=args.overwrite,
+                progress=not args.no_progress, engine=args.engine, address=args.address,
+                workers=args.workers)
     print(json.dumps(_short(out), indent=1))
     return 0
 
@@ -220,11 +223,11 @@ def register(commands, bench) -> None:
                    help=f"keypoint merge grid (default {sfm_defaults['grid_px']})")
     from ..sfm.cli import pair_flags
     pair_flags(p)
-    which = p.add_mutually_exclusive_group()
-    which.add_argument("--pairs", metavar="pairs.txt")
-    which.add_argument("--sequential", type=int, metavar="N")
-    which.add_argument("--retrieval-pairs", type=int, metavar="N",
-                       help="each image with its N nearest by the retrieval descriptor")
+    from ..sfm.cli import engine_flags, pair_source_flags
+    pair_source_flags(p)
+    p.add_argument("--retrieval-pairs", type=int, dest="retrieval", metavar="N",
+                   help=argparse.SUPPRESS)  # the flag's older name, before every command had it
+    engine_flags(p)
     from ..sfm.cli import mapping_flag
     mapping_flag(p)
     p.add_argument("--retrieval-clusters", type=int, metavar="N", help="VLAD codewords")

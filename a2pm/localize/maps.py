@@ -37,7 +37,7 @@ import tempfile
 import threading
 from collections import OrderedDict
 from pathlib import Path, PurePosixPath
-from typing import Any, Iterable, Mapping, Sequence
+from typing import Iterable, Mapping, Sequence
 
 import numpy as np
 
@@ -242,17 +242,20 @@ def build(images: str | os.PathLike, out: str | os.PathLike,
           cameras: str | os.PathLike | Sequence[str | os.PathLike] | None = None,
           conf: Mapping | None = None, *, subset: str = "all",
           pairs: str | os.PathLike | None = None, sequential: int | None = None,
-          retrieval_pairs: int | None = None, work: str | os.PathLike | None = None,
-          pipeline=None, overwrite: bool = False, progress: bool = True) -> dict:
+          retrieval_pairs: int | None = None, exhaustive: bool = False,
+          work: str | os.PathLike | None = None, pipeline=None, overwrite: bool = False,
+          progress: bool = True, engine: str = "local", address: str | None = None,
+          workers: int | None = None) -> dict:
     """Build a map of the images of ``images`` (``subset``: all, even, odd) with a2pm's SfM
     (:func:`a2pm.sfm.match_pairs`, then pycolmap's incremental mapping keeping every
     reconstruction) and write it to ``out``.  Returns :func:`info` of the new map.
 
     ``cameras``: one or more ``cameras.jsonl`` files (K per image; a line's image path is
     relative to its file); without them COLMAP estimates the focal length.  Pairs: every
-    pair (default), ``sequential`` neighbours, a ``pairs`` file, or each image's
-    ``retrieval_pairs`` nearest images by the retrieval descriptor.  ``work``: keep the
+    pair (default), or the union of a ``pairs`` file's, ``sequential`` neighbours and each
+    image's ``retrieval_pairs`` nearest images by the retrieval descriptor.  ``work``: keep the
     matching there (a second run resumes); by default a temporary folder, removed.
+    ``engine``, ``address``, ``workers``: who matches (:func:`a2pm.sfm.match_pairs`).
     ``pipeline``: an :class:`a2pm.pipeline.Pipeline` with a cache (its cache then holds the
     database images' features, so localizing with the map's matcher extracts nothing)."""
     from ..sfm import pairs as pairs_step
@@ -270,8 +273,6 @@ def build(images: str | os.PathLike, out: str | os.PathLike,
     if len(names) < 2:
         raise InputError(f"--images: {len(names)} image(s) in {images} ({subset}); a map needs "
                          "two at least", field="images")
-    if sum(x is not None for x in (pairs, sequential, retrieval_pairs)) > 1:
-        raise InputError("give one of --pairs, --sequential and --retrieval-pairs", field="pairs")
     cams = read_camera_files(cameras, images, names) if cameras else None
     pipeline = _pipeline(pipeline)
     scratch = None
@@ -292,24 +293,15 @@ def build(images: str | os.PathLike, out: str | os.PathLike,
             cameras_file.write_text("".join(json.dumps({
                 "image": f"images/{n}", "width": c.width, "height": c.height,
                 "K": np.asarray(c.K).tolist()}) + "\n" for n, c in cams.items()))
-        pair_kw: dict[str, Any] = {}
-        mode = "exhaustive"
-        if pairs is not None:
-            from ..sfm._io import write_pairs_file
-            listed = pairs_step.read_pairs(pairs, names)
-            pair_kw["pairs"] = write_pairs_file(work / "pairs.txt", listed)
-            mode = f"file:{Path(pairs).name}"
-        elif sequential is not None:
-            pair_kw["sequential"] = sequential
-            mode = f"sequential:{sequential}"
-        elif retrieval_pairs is not None:
-            pair_kw["pairs"] = _retrieval_pairs(work, src, names, sfm_conf, conf, pipeline,
-                                                retrieval_pairs)
-            mode = f"retrieval:{retrieval_pairs}"
-        else:
-            pair_kw["exhaustive"] = True
+        pair_kw = {"pairs": pairs, "sequential": sequential, "retrieval": retrieval_pairs,
+                   "exhaustive": exhaustive, "engine": engine, "address": address,
+                   "workers": workers}
+        mode = "+".join(m for m, v in (("file:" + Path(pairs).name if pairs else "", pairs),
+                                       (f"sequential:{sequential}", sequential),
+                                       (f"retrieval:{retrieval_pairs}", retrieval_pairs))
+                        if v is not None) or "exhaustive"
         done = match_pairs(sfm_conf, src, work / "sfm", cameras=cameras_file, progress=progress,
-                           pipeline=pipeline, **pair_kw)
+                           pipeline=pipeline, retrieval_conf=conf["retrieval"], **pair_kw)
         models = reconstruction.map_database(sfm_conf["mapping"], work / "sfm", src,
                                              known_intrinsics=cams is not None)
         if not models:
@@ -341,26 +333,6 @@ def _link_or_copy(source: Path, target: Path) -> None:
         os.link(source.resolve(), target)
     except OSError:
         shutil.copyfile(source, target)
-
-
-def _retrieval_pairs(work: Path, src: Path, names, sfm_conf, conf, pipeline, n: int) -> Path:
-    """Each image with its ``n`` most similar images by the retrieval descriptor."""
-    from ..image_io import read_image
-    from ..sfm._io import write_pairs_file
-    if not isinstance(n, int) or isinstance(n, bool) or n < 1:
-        raise InputError(f"--retrieval-pairs must be a positive whole number, got {n!r}",
-                         field="retrieval_pairs")
-    fc = {"matcher": sfm_conf["matcher"], "matcher_conf": dict(sfm_conf["matcher_conf"]),
-          "size": sfm_conf["size"]}
-    feats, _ = _local_features(names, lambda x: read_image(src / x, field=f"image {x}"), fc,
-                               pipeline)
-    index = RetrievalIndex.fit({x: f["descriptors"] for x, f in feats.items()}, fc,
-                               conf["retrieval"])
-    chosen = set()
-    for i, name in enumerate(index.names):
-        for other, _ in index.search(index.descriptors[i], n, exclude=[name]):
-            chosen.add(tuple(sorted((name, other))))
-    return write_pairs_file(work / "pairs.txt", sorted(chosen))
 
 
 def _pipeline(pipeline):

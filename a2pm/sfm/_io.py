@@ -7,17 +7,18 @@ run leaves finished files and no half-written one.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
 import shutil
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Mapping
+from typing import Iterator, Mapping
 
 import numpy as np
 
-from ..atomic import atomic_path, write_text_atomic
+from ..atomic import TMP_PREFIX, atomic_path, write_text_atomic
 from ..errors import ConfigError, InputError
 from ..geometry import check_intrinsics
 
@@ -187,6 +188,34 @@ class PairStore:
     def clear(self) -> None:
         if self.dir.is_dir():
             shutil.rmtree(self.dir)
+
+    @contextlib.contextmanager
+    def lock(self) -> Iterator[None]:
+        """The folder's writer lock (``OUT_DIR/.lock``, ``flock``: the kernel frees it when
+        its holder dies, however it dies).  A second run on the same folder is refused at
+        once; a run that takes it removes the temporary files a killed run left."""
+        import fcntl
+        path = self.dir.parent / ".lock"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with open(path, "a+") as f:
+            try:
+                fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                f.seek(0)
+                holder = f.read().strip() or "another process"
+                raise ConfigError(f"{self.dir.parent} is being written by another a2pm run "
+                                  f"(pid {holder}); wait for it or choose another --out",
+                                  field="out") from None
+            f.seek(0)
+            f.truncate()
+            f.write(str(os.getpid()))
+            f.flush()
+            for stale in self.dir.glob(TMP_PREFIX + "*") if self.dir.is_dir() else ():
+                stale.unlink(missing_ok=True)
+            try:
+                yield
+            finally:
+                fcntl.flock(f, fcntl.LOCK_UN)
 
 
 def check_settings(out_dir: Path, settings: dict, overwrite: bool) -> None:

@@ -6,7 +6,8 @@ import json
 
 from ..errors import InputError
 
-__all__ = ["register", "pair_flags", "mapping_flag", "mapping_conf"]
+__all__ = ["register", "pair_flags", "pair_source_flags", "engine_flags", "mapping_flag",
+           "mapping_conf"]
 
 
 def pair_flags(p) -> None:
@@ -18,6 +19,34 @@ def pair_flags(p) -> None:
     p.add_argument("--rotations", metavar="A,A,...",
                    help="in-plane turns (deg) of a pair's second image to try when upright "
                         "matching fails, e.g. 0,180 (default 0: upright only)")
+
+
+def pair_source_flags(p) -> None:
+    """Which pairs (a2pm match-pairs, a2pm sfm, a2pm map build): --exhaustive, or any of
+    --pairs, --sequential and --retrieval together (their union)."""
+    p.add_argument("--pairs", metavar="pairs.txt",
+                   help="one pair of image names per line, separated by a space")
+    p.add_argument("--exhaustive", action="store_true",
+                   help="all pairs (the default when no other pair flag is given)")
+    p.add_argument("--sequential", type=int, metavar="N",
+                   help="each image (by sorted name) with the next N (video)")
+    p.add_argument("--retrieval", type=int, metavar="N",
+                   help="each image with its N nearest by the retrieval descriptor (VLAD over "
+                        "its local features); with --sequential: neighbours plus loop closures")
+
+
+def engine_flags(p) -> None:
+    """Who matches (a2pm match-pairs, a2pm sfm, a2pm map build)."""
+    p.add_argument("--engine", choices=("local", "ray"), default="local",
+                   help="local: this process (default); ray: Ray tasks on a cluster, the "
+                        "results written here")
+    p.add_argument("--address", metavar="ADDR",
+                   help="with --engine ray: the cluster (auto, host:6379, ray://host:10001); "
+                        "default $RAY_ADDRESS, else a local cluster started for the run")
+    p.add_argument("--workers", type=int, default=None,
+                   help="requests in flight with --server (default 4); Ray actors with "
+                        "--engine ray (default: one per 2 CPUs of the cluster); local "
+                        "matching runs one pair at a time on every core")
 
 
 def _setting(text: str):
@@ -62,12 +91,7 @@ def _common(p, defaults) -> None:
     p.add_argument("--cameras", metavar="cameras.jsonl",
                    help="intrinsics per image (K; R, t optional ground truth); without it "
                         "fundamental matrices, and COLMAP estimates the focal length")
-    which = p.add_mutually_exclusive_group()
-    which.add_argument("--pairs", metavar="pairs.txt",
-                       help="one pair of image names per line, separated by a space")
-    which.add_argument("--exhaustive", action="store_true", help="all pairs (the default)")
-    which.add_argument("--sequential", type=int, metavar="N",
-                       help="each image (by sorted name) with the next N")
+    pair_source_flags(p)
     p.add_argument("--preset", default="default", help="named settings: "
                    "default, xfeat, dmesa, dmesa-xfeat, fast (a2pm.sfm.presets)")
     p.add_argument("--area", help=f"area method: none, dmesa, mesa (default {defaults['area']})")
@@ -81,9 +105,7 @@ def _common(p, defaults) -> None:
                         f"(default {defaults['grid_px']}; 0: exact coordinates only)")
     p.add_argument("--server", metavar="URL", help="match through a running a2pm service")
     p.add_argument("--api-key", help="the service's API key (with --server)")
-    p.add_argument("--workers", type=int, default=4,
-                   help="requests in flight with --server (default 4); local matching runs "
-                        "one pair at a time on every core")
+    engine_flags(p)
     p.add_argument("--device", default="auto", help="auto, cpu, cuda, ... (local matching)")
     p.add_argument("--overwrite", action="store_true",
                    help="replace what OUT_DIR holds from other settings")
@@ -93,7 +115,7 @@ def _common(p, defaults) -> None:
 def _kwargs(args) -> dict:
     from .match import parse_rotations
     from .run import resolve_conf
-    if args.workers < 1:
+    if args.workers is not None and args.workers < 1:
         raise InputError(f"--workers must be at least 1, got {args.workers}", field="workers")
     conf = resolve_conf(args.preset, area=args.area, matcher=args.matcher, size=args.size,
                         grid_px=args.grid_px, rotations=parse_rotations(args.rotations),
@@ -103,13 +125,14 @@ def _kwargs(args) -> dict:
         conf = resolve_conf(conf, matcher_conf={**conf["matcher_conf"],
                                                 "max_keypoints": args.max_keypoints})
     pipeline = None
-    if not args.server:
+    if not args.server and args.engine == "local":
         from ..cache import Cache
         from ..pipeline import Pipeline
         pipeline = Pipeline(device=args.device, cache=Cache())
     return dict(conf=conf, images=args.images, out=args.out, cameras=args.cameras,
                 pairs=args.pairs, exhaustive=args.exhaustive, sequential=args.sequential,
-                server=args.server, workers=args.workers, overwrite=args.overwrite,
+                retrieval=args.retrieval, server=args.server, workers=args.workers,
+                engine=args.engine, address=args.address, overwrite=args.overwrite,
                 progress=not args.no_progress, pipeline=pipeline, api_key=args.api_key)
 
 
@@ -117,7 +140,8 @@ def _match_pairs(args) -> int:
     from .run import match_pairs
     done = match_pairs(**_kwargs(args))
     keys = ("n_pairs", "n_matched", "n_skipped", "images", "keypoints", "matches",
-            "inlier_matches", "verified_pairs", "pairs_per_second", "seconds")
+            "inlier_matches", "verified_pairs", "pairs_per_second", "seconds", "timings",
+            "engine", "workers")
     print(json.dumps({k: done[k] for k in keys}))
     return 0
 

@@ -21,7 +21,7 @@ from ._io import Camera, PairRecord, PairStore
 
 __all__ = ["image_size", "record_from_pipeline", "record_from_client", "match_local",
            "match_remote", "ImageReader", "check_options", "service_options", "check_rotations",
-           "rotate_image", "unrotate_points", "parse_rotations"]
+           "rotate_image", "unrotate_points", "parse_rotations", "progress_bar"]
 
 log = logging.getLogger(__name__)
 
@@ -189,21 +189,22 @@ def match_rotated(pipeline, image0, image1, K0, K1, options: Mapping,
     return best, best_angle
 
 
-def _bar(total: int, enabled: bool, desc: str):
+def progress_bar(total: int, enabled: bool, desc: str, unit: str = "pair"):
+    """A tqdm bar (done / total, per second, ETA) on stderr; a context manager."""
     from tqdm.auto import tqdm
-    return tqdm(total=total, unit="pair", desc=desc, disable=not enabled, smoothing=0.1,
+    return tqdm(total=total, unit=unit, desc=desc, disable=not enabled, smoothing=0.1,
                 dynamic_ncols=True)
 
 
 def match_local(pipeline, images_dir: Path, todo: Sequence[tuple[str, str]], store: PairStore,
                 cameras: Mapping[str, Camera] | None, options: Mapping, progress: bool = True,
                 on_pair: Callable[[PairRecord], None] | None = None,
-                rotations: Sequence[int] = (0,), rotation_min_inliers: int = 15) -> int:
+                rotations: Sequence[int] = (0,), rotation_min_inliers: int = 15,
+                read: ImageReader | None = None) -> int:
     """Match ``todo`` one pair after the other with ``pipeline`` (its models use every core);
     ``rotations``: see :func:`match_rotated`."""
-    read = ImageReader(images_dir)
-    bar = _bar(len(todo), progress, "a2pm match-pairs")
-    try:
+    read = read or ImageReader(images_dir)
+    with progress_bar(len(todo), progress, "a2pm: pairs") as bar:
         for a, b in todo:
             c0 = cameras[a] if cameras else None
             c1 = cameras[b] if cameras else None
@@ -217,8 +218,6 @@ def match_local(pipeline, images_dir: Path, todo: Sequence[tuple[str, str]], sto
             if on_pair is not None:
                 on_pair(rec)
             bar.update(1)
-    finally:
-        bar.close()
     return len(todo)
 
 

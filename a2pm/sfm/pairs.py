@@ -1,4 +1,6 @@
-"""Step 1: which image pairs to match.
+"""Step 1: which image pairs to match: exhaustive, or the union of a pairs file's,
+sequential neighbours' and retrieval's (each image with its nearest by the maps'
+retrieval descriptor).
 
 Image names are paths relative to the images folder, with ``/`` separators, as
 hloc and COLMAP write them.  A pairs file holds one pair per line, the two names
@@ -9,12 +11,14 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
-from typing import Iterable, Sequence
+from typing import Callable, Iterable, Mapping, Sequence
+
+import numpy as np
 
 from ..errors import InputError
 
 __all__ = ["IMAGE_SUFFIXES", "list_images", "exhaustive_pairs", "sequential_pairs", "read_pairs",
-           "main"]
+           "retrieval_pairs", "union", "check_count", "select", "main"]
 
 # what a2pm.image_io.decode_image reads (OpenCV's decoders)
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".webp", ".tif", ".tiff", ".bmp", ".pgm", ".ppm",
@@ -42,9 +46,7 @@ def exhaustive_pairs(names: Sequence[str]) -> list[tuple[str, str]]:
 
 def sequential_pairs(names: Sequence[str], overlap: int) -> list[tuple[str, str]]:
     """Each image (by sorted name) with the next ``overlap`` images."""
-    if not isinstance(overlap, int) or isinstance(overlap, bool) or overlap < 1:
-        raise InputError(f"--sequential must be a positive whole number, got {overlap!r}",
-                         field="sequential")
+    check_count(overlap, "sequential")
     names = sorted(names)
     return [(a, names[j]) for i, a in enumerate(names)
             for j in range(i + 1, min(i + 1 + overlap, len(names)))]
@@ -88,18 +90,76 @@ def read_pairs(path: str | os.PathLike, names: Iterable[str]) -> list[tuple[str,
     return pairs
 
 
-def main(images_dir, pairs_file=None, exhaustive: bool = False, sequential: int | None = None
-         ) -> tuple[list[str], list[tuple[str, str]]]:
-    """The images of ``images_dir`` and the pairs to match: from ``pairs_file``, every
-    ``sequential`` neighbours, or all of them (``exhaustive``, the default)."""
-    names = list_images(images_dir)
-    if sum(x is not None and x is not False for x in (pairs_file, sequential, exhaustive or None)) > 1:
-        raise InputError("give one of --pairs, --exhaustive and --sequential", field="pairs")
-    if pairs_file is not None:
-        return names, read_pairs(pairs_file, names)
-    if len(names) < 2:
+def retrieval_pairs(descriptors: Mapping[str, np.ndarray], n: int, feature_conf: Mapping,
+                    retrieval_conf: Mapping | None = None) -> list[tuple[str, str]]:
+    """Each image with its ``n`` nearest images by the retrieval descriptor that maps use
+    (:class:`a2pm.localize.retrieval.RetrievalIndex`: VLAD over the images' own local
+    ``descriptors``, name -> ``M x D``), each pair once, in name order.  Deterministic: the
+    codebook's k-means is seeded."""
+    check_count(n, "retrieval")
+    from ..localize.retrieval import RetrievalIndex
+    index = RetrievalIndex.fit(descriptors, dict(feature_conf), retrieval_conf)
+    chosen = set()
+    for i, name in enumerate(index.names):
+        for other, _ in index.search(index.descriptors[i], n, exclude=[name]):
+            chosen.add((name, other) if name < other else (other, name))
+    return sorted(chosen)
+
+
+def check_count(n, flag: str) -> int:
+    if not isinstance(n, int) or isinstance(n, bool) or n < 1:
+        raise InputError(f"--{flag} must be a positive whole number, got {n!r}", field=flag)
+    return n
+
+
+def union(*lists: Iterable[tuple[str, str]]) -> list[tuple[str, str]]:
+    """The pairs of every list, each pair once (either order; the first orientation seen
+    kept), in the order first seen."""
+    out, seen = [], set()
+    for pairs in lists:
+        for a, b in pairs:
+            key = (a, b) if a < b else (b, a)
+            if key not in seen:
+                seen.add(key)
+                out.append((a, b))
+    return out
+
+
+def select(names: Sequence[str], pairs_file=None, exhaustive: bool = False,
+           sequential: int | None = None, retrieval: int | None = None
+           ) -> list[tuple[str, str]]:
+    """The flags checked, and the pairs that need no features: every pair (``exhaustive``,
+    or no flag at all), else the union of a ``pairs_file``'s and every image with its next
+    ``sequential`` (video).  ``retrieval``'s pairs come later, from the per-image features
+    (:func:`retrieval_pairs`), and join this list with :func:`union`."""
+    if exhaustive and any(x is not None for x in (pairs_file, sequential, retrieval)):
+        raise InputError("--exhaustive takes every pair; it does not combine with --pairs, "
+                         "--sequential or --retrieval", field="pairs")
+    if pairs_file is None and len(names) < 2:
         raise InputError(f"--images: one image only ({names[0]}); matching needs two",
                          field="images")
-    if sequential is not None:
-        return names, sequential_pairs(names, sequential)
-    return names, exhaustive_pairs(names)
+    if retrieval is not None:
+        check_count(retrieval, "retrieval")
+    if pairs_file is None and sequential is None and retrieval is None:
+        return exhaustive_pairs(names)
+    listed = read_pairs(pairs_file, names) if pairs_file is not None else []
+    return union(listed, sequential_pairs(names, sequential) if sequential is not None else [])
+
+
+def main(images_dir, pairs_file=None, exhaustive: bool = False, sequential: int | None = None,
+         retrieval: int | None = None,
+         descriptors: Callable[[list[str]], Mapping[str, np.ndarray]] | None = None,
+         feature_conf: Mapping | None = None, retrieval_conf: Mapping | None = None
+         ) -> tuple[list[str], list[tuple[str, str]]]:
+    """The images of ``images_dir`` and the pairs to match (:func:`select`, then with
+    ``retrieval`` each image with its nearest, from ``descriptors(names)``: the images'
+    local descriptors by name, made with ``feature_conf``)."""
+    names = list_images(images_dir)
+    chosen = select(names, pairs_file, exhaustive, sequential, retrieval)
+    if retrieval is not None:
+        if descriptors is None:
+            raise InputError("--retrieval needs the images' features: no engine given",
+                             field="retrieval")
+        chosen = union(chosen, retrieval_pairs(descriptors(names), retrieval,
+                                               feature_conf or {}, retrieval_conf))
+    return names, chosen

@@ -26,7 +26,8 @@ from ..config import merge_conf
 from ..errors import ConfigError, InputError
 from . import export, pairs as pairs_step, reconstruction
 from ._io import PairStore, cameras_digest, check_settings, read_cameras
-from .match import check_options, check_rotations, image_size, match_local, match_remote
+from .engines import ENGINES, LocalEngine, ServerEngine
+from .match import check_options, check_rotations, image_size
 
 __all__ = ["default_conf", "presets", "resolve_conf", "match_pairs", "sfm"]
 
@@ -94,14 +95,16 @@ def resolve_conf(conf: str | Mapping | None = None, **overrides) -> Mapping[str,
     return out
 
 
-def _prepare(conf, images, out, cameras, pairs, exhaustive, sequential, overwrite):
+def _prepare(conf, images, out, cameras, pairs, exhaustive, sequential, retrieval, overwrite):
     """Everything checked and the folder claimed before any matching (bad input writes
-    nothing)."""
+    nothing).  The pairs that need no features are chosen here; ``used``: the images the
+    per-image step must prepare (every image with ``retrieval``)."""
     images, out = Path(images), Path(out)
     if out.exists() and not out.is_dir():
         raise InputError(f"--out: {out} exists and is not a folder", field="out")
-    names, pair_list = pairs_step.main(images, pairs, exhaustive, sequential)
-    used = sorted({n for p in pair_list for n in p})
+    names = pairs_step.list_images(images)
+    fixed = pairs_step.select(names, pairs, exhaustive, sequential, retrieval)
+    used = names if retrieval is not None else sorted({n for p in fixed for n in p})
     sizes = {n: image_size(images / n, n) for n in used}
     cams = read_cameras(cameras, images, used) if cameras else None
     for n in used if cams else ():
@@ -124,50 +127,106 @@ def _prepare(conf, images, out, cameras, pairs, exhaustive, sequential, overwrit
         settings.update(rotations=list(rotations),
                         rotation_min_inliers=conf["rotation_min_inliers"])
     check_settings(out, settings, overwrite)
-    scales = {n: conf["size"] / max(sizes[n]) for n in used}
-    return images, out, pair_list, sizes, cams, options, scales
+    return images, out, fixed, used, sizes, cams, options
+
+
+def _engine(engine, conf, images, options, cams, server, address, workers, progress, pipeline,
+            api_key):
+    if engine not in ENGINES:
+        raise ConfigError(f"unknown engine {engine!r}; allowed: {', '.join(ENGINES)}",
+                          field="engine")
+    rotations = tuple(conf["rotations"])
+    if server and engine != "local":
+        raise ConfigError("--server and --engine ray are two ways to match; give one",
+                          field="engine")
+    if address and engine != "ray":
+        raise ConfigError("--address is the Ray cluster's: it needs --engine ray",
+                          field="address")
+    if server and rotations != (0,):
+        raise ConfigError("rotations other than [0] match locally only (not with --server)",
+                          field="rotations")
+    if server and "estimator" in options:
+        raise ConfigError("estimator: the local matching's only (not with --server)",
+                          field="estimator")
+    if server:
+        return ServerEngine(server, images, options, cams, workers or 4, progress, api_key)
+    if engine == "ray":
+        from .ray_engine import RayEngine
+        return RayEngine(images, options, cams, workers=workers, address=address,
+                         rotations=rotations, rotation_min_inliers=conf["rotation_min_inliers"],
+                         progress=progress)
+    if pipeline is None:
+        from ..cache import Cache
+        from ..pipeline import Pipeline
+        pipeline = Pipeline(cache=Cache())
+    return LocalEngine(pipeline, images, options, cams, rotations, conf["rotation_min_inliers"],
+                       progress)
 
 
 def match_pairs(conf: str | Mapping | None, images: str | os.PathLike, out: str | os.PathLike,
                 cameras: str | os.PathLike | None = None, pairs: str | os.PathLike | None = None,
                 exhaustive: bool = False, sequential: int | None = None,
-                server: str | None = None, workers: int | None = None, overwrite: bool = False,
-                progress: bool = True, pipeline=None, api_key: str | None = None) -> dict:
-    """Match the pairs of ``images`` into ``out`` (resumable), then write ``database.db``,
-    ``features.h5``, ``matches.h5`` and ``pairs.txt``.  Returns counts and timings."""
+                retrieval: int | None = None, server: str | None = None,
+                workers: int | None = None, engine: str = "local", address: str | None = None,
+                overwrite: bool = False, progress: bool = True, pipeline=None,
+                api_key: str | None = None, retrieval_conf: Mapping | None = None) -> dict:
+    """Match the pairs of ``images`` into ``out``, then write ``database.db``,
+    ``features.h5``, ``matches.h5`` and ``pairs.txt``.  Returns counts and timings.
+
+    Pairs: every pair (``exhaustive``, the default), or the union of a ``pairs`` file's,
+    each image with its next ``sequential`` and each image with its ``retrieval`` nearest
+    by the retrieval descriptor.  The engine (:mod:`.engines`): this process (``local``),
+    the service at ``server`` (``workers`` requests in flight), or a Ray cluster
+    (``engine="ray"``, ``address``; ``workers`` actors).  First every image's own work,
+    then the pairs, each stored as it finishes: killed at any moment, the same call again
+    matches only the pairs not stored yet, and writes the same files."""
     t0 = time.perf_counter()
     conf = resolve_conf(conf)
-    images, out, pair_list, sizes, cams, options, scales = _prepare(
-        conf, images, out, cameras, pairs, exhaustive, sequential, overwrite)
+    images, out, fixed, used, sizes, cams, options = _prepare(
+        conf, images, out, cameras, pairs, exhaustive, sequential, retrieval, overwrite)
     store = PairStore(out)
-    todo = [p for p in pair_list if not store.has(*p)]
-    if len(todo) < len(pair_list):
-        log.info("%d of %d pairs already matched in %s", len(pair_list) - len(todo),
-                 len(pair_list), out)
-    t_match = time.perf_counter()
-    rotations = tuple(conf["rotations"])
-    if todo and server and rotations != (0,):
-        raise ConfigError("rotations other than [0] match locally only (not with --server)",
-                          field="rotations")
-    if todo and server and "estimator" in options:
-        raise ConfigError("estimator: the local matching's only (not with --server)",
-                          field="estimator")
-    if todo and server:
-        match_remote(server, images, todo, store, cams, options, workers or 4, progress, api_key)
-    elif todo:
-        if pipeline is None:
-            from ..cache import Cache
-            from ..pipeline import Pipeline
-            pipeline = Pipeline(cache=Cache())
-        match_local(pipeline, images, todo, store, cams, options, progress,
-                    rotations=rotations, rotation_min_inliers=conf["rotation_min_inliers"])
-    match_s = time.perf_counter() - t_match
-    counts = export.main({"grid_px": conf["grid_px"]}, out, pair_list, sizes, scales, cams)
+    timings = {}
+    with store.lock():
+        runner = _engine(engine, conf, images, options, cams, server, address, workers,
+                         progress, pipeline, api_key)
+        try:
+            pair_list, todo = fixed, [p for p in fixed if not store.has(*p)]
+            t = time.perf_counter()
+            if retrieval is not None:
+                descriptors = runner.prepare(used, descriptors=True)
+                nearest = pairs_step.retrieval_pairs(
+                    descriptors, retrieval, {k: options[k] for k in ("matcher", "size")},
+                    retrieval_conf)
+                pair_list = pairs_step.union(fixed, nearest)
+                todo = [p for p in pair_list if not store.has(*p)]
+                if runner.name != "server":  # the pairs' images are prepared already
+                    timings["images"] = time.perf_counter() - t
+            elif todo and runner.name != "server":
+                runner.prepare(sorted({n for p in todo for n in p}))
+                timings["images"] = time.perf_counter() - t
+            if len(todo) < len(pair_list):
+                log.info("%d of %d pairs already matched in %s", len(pair_list) - len(todo),
+                         len(pair_list), out)
+            t = time.perf_counter()
+            if todo:
+                runner.match(todo, store)
+            timings["pairs"] = time.perf_counter() - t
+            workers = runner.stats()
+        finally:
+            runner.close()
+    match_s = sum(timings.values())
+    used = sorted({n for p in pair_list for n in p})
+    scales = {n: conf["size"] / max(sizes[n]) for n in used}
+    t = time.perf_counter()
+    counts = export.main({"grid_px": conf["grid_px"]}, out, pair_list,
+                         {n: sizes[n] for n in used}, scales, cams and {n: cams[n] for n in used})
+    timings["export"] = time.perf_counter() - t
     return {"n_pairs": len(pair_list), "n_matched": len(todo),
             "n_skipped": len(pair_list) - len(todo), "match_seconds": match_s,
             "pairs_per_second": len(todo) / match_s if todo and match_s > 0 else None,
-            "seconds": time.perf_counter() - t0, "intrinsics": cams,
-            **counts}
+            "seconds": time.perf_counter() - t0, "timings": timings, "engine": runner.name,
+            "workers": workers,
+            "intrinsics": cams and {n: cams[n] for n in used}, **counts}
 
 
 def sfm(conf: str | Mapping | None, images: str | os.PathLike, out: str | os.PathLike,
@@ -178,9 +237,14 @@ def sfm(conf: str | Mapping | None, images: str | os.PathLike, out: str | os.Pat
     conf = resolve_conf(conf)
     done = match_pairs(conf, images, out, cameras=cameras, **kwargs)
     cams = done["intrinsics"]
+    t_map = time.perf_counter()
     model = reconstruction.main(conf["mapping"], out, images, known_intrinsics=cams is not None)
+    mapping_s = time.perf_counter() - t_map
     summary = reconstruction.summarize(model, done["images"], done["n_pairs"],
                                        time.perf_counter() - t0, cams)
+    # seconds per stage: images (per-image work), pairs, export, mapping
+    summary["timings"] = {k: round(v, 3) for k, v in {**done["timings"],
+                                                      "mapping": mapping_s}.items()}
     reconstruction.write_summary(Path(out), summary)
     if summary["n_registered"] == 0:
         print(f"a2pm sfm: no image was registered ({done['verified_pairs']} of "

@@ -23,6 +23,7 @@ from a2pm.errors import ConfigError, InputError
 from a2pm.pipeline import Pipeline
 from a2pm.sfm import match_pairs, sfm
 from a2pm.sfm import h5 as h5io
+from a2pm.sfm._io import PairStore
 from a2pm.sfm.merge import one_to_one
 from a2pm.sfm.pairs import exhaustive_pairs, read_pairs, sequential_pairs
 
@@ -155,7 +156,9 @@ def test_chain_gives_tracks_of_length_three(chain):
     assert set(json.loads((out / "summary.json").read_text())) == {
         "n_images", "n_registered", "n_points3d", "mean_reprojection_error_px",
         "mean_track_length", "n_pairs", "seconds", "position_error_median",
-        "rotation_error_median_deg", "registered_names"}
+        "rotation_error_median_deg", "registered_names", "timings"}
+    assert set(summary["timings"]) == {"images", "pairs", "export", "mapping"}
+    assert all(v >= 0 for v in summary["timings"].values())
 
 
 def test_five_image_reconstruction_registers_all(fountain, pipeline, tmp_path):
@@ -232,12 +235,59 @@ def test_resume_after_a_killed_run(fountain, tmp_path):
     assert all(p.stat().st_mtime_ns == t for p, t in done.items())  # not redone
     assert report["verified_pairs"] >= 4 and (out / "database.db").is_file()
     assert not [p for p in out.rglob(".tmp-*")]
+    # the same files, in content, as a run that was never killed (a cache of its own)
+    whole = tmp_path / "whole"
+    clean = subprocess.run([sys.executable, "-m", "a2pm.cli",
+                            *map(str, [*args[:6], whole, *args[7:]])],
+                           env={**env, "A2PM_CACHE_DIR": str(tmp_path / "c2")},
+                           capture_output=True, text=True, timeout=600)
+    assert clean.returncode == 0, clean.stderr
+    assert_same_outputs(out, whole)
     # the same folder with other settings is refused, and nothing in it changes
     before = (out / "database.db").stat().st_mtime_ns
     other = run_cli(*args[:-3], "--size", 256)
     assert other.returncode == 2 and other.stderr.count("\n") == 1
     assert "other settings" in other.stderr and "size 320 (now 256)" in other.stderr
     assert (out / "database.db").stat().st_mtime_ns == before
+
+
+def assert_same_outputs(a: Path, b: Path) -> None:
+    """Two SfM folders hold the same pairs, stored matches, h5 datasets and database rows."""
+    import h5py
+    assert (a / "pairs.txt").read_bytes() == (b / "pairs.txt").read_bytes()
+    stored_a, stored_b = sorted((a / "pairs").glob("*.npz")), sorted((b / "pairs").glob("*.npz"))
+    assert [p.name for p in stored_a] == [p.name for p in stored_b]
+    for pa, pb in zip(stored_a, stored_b):
+        with np.load(pa) as za, np.load(pb) as zb:
+            assert za.files == zb.files
+            for k in za.files:
+                np.testing.assert_array_equal(za[k], zb[k], err_msg=f"{pa.name} {k}")
+    for name in ("features.h5", "matches.h5"):
+        with h5py.File(a / name) as fa, h5py.File(b / name) as fb:
+            keys_a, keys_b = [], []
+            fa.visititems(lambda k, v: keys_a.append(k) if isinstance(v, h5py.Dataset) else None)
+            fb.visititems(lambda k, v: keys_b.append(k) if isinstance(v, h5py.Dataset) else None)
+            assert keys_a == keys_b and keys_a
+            for k in keys_a:
+                np.testing.assert_array_equal(fa[k][()], fb[k][()], err_msg=f"{name} {k}")
+    da, db = (pycolmap.Database.open(str(x / "database.db")) for x in (a, b))
+    try:
+        ia = {im.name: im.image_id for im in da.read_all_images()}
+        ib = {im.name: im.image_id for im in db.read_all_images()}
+        assert ia == ib
+        for image_id in ia.values():
+            np.testing.assert_array_equal(da.read_keypoints(image_id), db.read_keypoints(image_id))
+        pa, ga = da.read_two_view_geometries()
+        pb, gb = db.read_two_view_geometries()
+        assert list(pa) == list(pb)
+        for x, y in zip(ga, gb):
+            np.testing.assert_array_equal(x.inlier_matches, y.inlier_matches)
+        for pair_id in pa:
+            pair = pycolmap.pair_id_to_image_pair(pair_id)
+            np.testing.assert_array_equal(da.read_matches(*pair), db.read_matches(*pair))
+    finally:
+        da.close()
+        db.close()
 
 
 def write_blank(path: Path) -> None:
@@ -433,3 +483,64 @@ def test_verification_estimator_option(fountain, tmp_path):
         match_pairs({**CONF, "estimator": "poselib", "estimator_threshold": -1},
                     fountain / "images", tmp_path / "o", progress=False)
     assert not (tmp_path / "o").exists()
+
+
+def mixed_scenes(data_dir: Path, root: Path, per_scene: int = 3) -> Path:
+    """A folder of two scenes' first images, names prefixed by scene."""
+    images = root / "mixed"
+    images.mkdir()
+    for scene, prefix in (("fountain-P11", "fountain"), ("Herz-Jesus-P8", "herzjesu")):
+        for i in range(per_scene):
+            os.symlink(data_dir / "sfm" / scene / "images" / f"{i:04d}.jpg",
+                       images / f"{prefix}-{i:04d}.jpg")
+    return images
+
+
+def test_retrieval_pairs_find_the_scenes_and_join_sequential(data_dir, tmp_path):
+    """Each image with its 2 nearest by the retrieval descriptor, on two scenes of 3: the
+    pairs stay inside their scene; every image is extracted once, before any pair."""
+    images = mixed_scenes(data_dir, tmp_path)
+    pipeline = Pipeline(device="cpu", cache=Cache(tmp_path / "cache"))
+    done = match_pairs(CONF, images, tmp_path / "r", retrieval=2, progress=False,
+                       pipeline=pipeline)
+    pairs = [tuple(line.split()) for line in (tmp_path / "r" / "pairs.txt").read_text().splitlines()]
+    assert len(pairs) == 6 and all(a.split("-")[0] == b.split("-")[0] for a, b in pairs), pairs
+    pm = pipeline._part("matcher", CONF["matcher"], CONF["matcher_conf"])
+    assert pm.feature_stats["extractions"] == 6
+    assert done["n_matched"] == 6 and set(done["timings"]) == {"images", "pairs", "export"}
+    # with --sequential 1: the neighbours too (one of them across the scenes), each pair once
+    done = match_pairs(CONF, images, tmp_path / "rs", retrieval=2, sequential=1,
+                       progress=False, pipeline=pipeline)
+    both = [tuple(line.split()) for line in (tmp_path / "rs" / "pairs.txt").read_text().splitlines()]
+    assert set(both) == set(pairs) | {("fountain-0002.jpg", "herzjesu-0000.jpg")}
+    assert len(both) == 7 and pm.feature_stats["extractions"] == 6
+    with pytest.raises(InputError, match="--exhaustive takes every pair"):
+        match_pairs(CONF, images, tmp_path / "x", retrieval=2, exhaustive=True, progress=False,
+                    pipeline=pipeline)
+    with pytest.raises(InputError, match="--retrieval must be a positive whole number"):
+        match_pairs(CONF, images, tmp_path / "x", retrieval=0, progress=False, pipeline=pipeline)
+    assert not (tmp_path / "x").exists()
+
+
+def test_a_second_run_on_the_same_folder_is_refused(fountain, tmp_path):
+    """The folder's lock: held by a live process, a second run is refused at once; the
+    lock dies with its holder (SIGKILL), and the temporary files it left are removed."""
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "pairs").mkdir()
+    (out / "pairs" / ".tmp-left.npz.abc").write_bytes(b"half")
+    holder = subprocess.Popen(
+        [sys.executable, "-c", "import sys, time\nfrom a2pm.sfm._io import PairStore\n"
+         f"with PairStore({str(out)!r}).lock():\n    print('held', flush=True)\n"
+         "    time.sleep(600)\n"], stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        assert not (out / "pairs" / ".tmp-left.npz.abc").exists()
+        with pytest.raises(ConfigError, match=f"pid {holder.pid}"):
+            with PairStore(out).lock():
+                pass
+    finally:
+        holder.kill()
+        holder.wait()
+    with PairStore(out).lock():  # freed by the kernel
+        pass
