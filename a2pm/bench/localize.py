@@ -254,7 +254,9 @@ def bench_localize(map_path, queries, cameras: Sequence | None, conf: Mapping | 
         extra = {"seconds_per_query_warm": warm, "match_calls_seconds": calls,
                  "match_calls": float(np.mean([x["match_calls"] for x in rows])),
                  "ratio_to_matches": warm / calls if calls else None}
-    return {"n_queries": n, "n_localized": len(good),
+    localized = sum(1 for x in rows if x["localized"])
+    return {"n_queries": n, "n_localized": localized, "n_judged": len(good),
+            "not_judged": _not_judged(rows, aligned, localized - len(good)),
             ("position_error_median_of_extent" if arbitrary_scale else
              "position_error_median"): pos,
             "rotation_error_median_deg": rot,
@@ -266,6 +268,20 @@ def bench_localize(map_path, queries, cameras: Sequence | None, conf: Mapping | 
             "stages_per_query": {key: float(np.mean([x["timings"].get(key, 0.0) for x in rows]))
                                  for key in TIMING_KEYS} if rows else {},
             "k": k, "area": loc.conf["area"], "matcher": loc.conf["matcher"], **extra}
+
+
+def _not_judged(rows, aligned: dict, count: int) -> str | None:
+    """Why ``count`` localized queries have no position error (None when every one has)."""
+    if not count:
+        return None
+    if not aligned:
+        return (f"{count} localized quer{'y' if count == 1 else 'ies'} not judged: --cameras "
+                "gives the truth of fewer than 3 of the map's database images of any scene, so "
+                "the map's frame cannot be aligned to the truth's (give the database images' "
+                "cameras too)")
+    return (f"{count} localized quer{'y' if count == 1 else 'ies'} not judged: localized in a "
+            "reconstruction that holds fewer than 3 database images of its scene with a true "
+            "camera in --cameras")
 
 
 def _versus_matches(loc, query, K, names) -> dict:

@@ -6,8 +6,10 @@ Every command that turns a pair list into matches (``a2pm match-pairs``, ``a2pm 
 
 1. ``prepare(names, descriptors)``: the per-image work, once per image (features,
    segmentation and area products, through the content-addressed cache), with a
-   progress bar of images; with ``descriptors=True`` it returns each image's local
+   progress bar of images; with ``descriptors=True`` it gives each image's local
    descriptors for the retrieval pairs.
+   An image whose file does not decode is skipped with a warning (its name and reason
+   returned beside), never a failed run.
 2. ``match(todo, store)``: the pairs, each stored (:class:`~a2pm.sfm._io.PairStore`,
    atomically) as soon as it finishes, with a progress bar of pairs (pairs/s, ETA).
 
@@ -18,25 +20,34 @@ itself); :class:`a2pm.sfm.ray_engine.RayEngine` spreads both over a Ray cluster.
 
 from __future__ import annotations
 
+import logging
 import os
 from pathlib import Path
 from typing import Mapping, Sequence
 
 import numpy as np
 
-from ..errors import ConfigError
+from ..errors import ConfigError, InputError
 from ._io import Camera, PairStore
 from .match import ImageReader, match_local, match_remote, progress_bar
 
 __all__ = ["ENGINES", "LocalEngine", "ServerEngine", "local_descriptors", "pipeline_stats",
-           "prepare_options"]
+           "prepare_options", "skip"]
 
 ENGINES = ("local", "ray")
+
+log = logging.getLogger(__name__)
 
 
 def prepare_options(options: Mapping) -> dict:
     """The matching options that :meth:`Pipeline.prepare` takes (not the verification's)."""
     return {k: options[k] for k in ("area", "matcher", "size", "matcher_conf")}
+
+
+def skip(name: str, exc: InputError) -> str:
+    """An image left out of the run, with a warning naming it; the reason."""
+    log.warning("skipped image %s: %s", name, exc.message)
+    return exc.message
 
 
 def pipeline_stats(pipeline) -> dict:
@@ -78,17 +89,22 @@ class LocalEngine:
         self.read = ImageReader(images_dir)
 
     def prepare(self, names: Sequence[str], descriptors: bool = False
-                ) -> dict[str, np.ndarray] | None:
+                ) -> tuple[dict[str, np.ndarray] | None, dict[str, str]]:
         opts = prepare_options(self.options)
-        out = {} if descriptors else None
+        out, skipped = ({} if descriptors else None), {}
         with progress_bar(len(names), self.progress, "a2pm: images", "image") as bar:
             for name in names:
-                image = self.read(name)
+                try:
+                    image = self.read(name)
+                except InputError as exc:  # a file that does not decode
+                    skipped[name] = skip(name, exc)
+                    bar.update(1)
+                    continue
                 self.pipeline.prepare(image, **opts)
                 if out is not None:
                     out[name] = local_descriptors(self.pipeline, image, self.options)
                 bar.update(1)
-        return out
+        return out, skipped
 
     def match(self, todo: Sequence[tuple[str, str]], store: PairStore) -> int:
         return match_local(self.pipeline, self.images_dir, todo, store, self.cameras,
@@ -117,9 +133,9 @@ class ServerEngine:
         self.api_key, self._pipeline = api_key, pipeline
 
     def prepare(self, names: Sequence[str], descriptors: bool = False
-                ) -> dict[str, np.ndarray] | None:
+                ) -> tuple[dict[str, np.ndarray] | None, dict[str, str]]:
         if not descriptors:
-            return None
+            return None, {}
         if self._pipeline is None:
             from ..cache import Cache
             from ..pipeline import Pipeline

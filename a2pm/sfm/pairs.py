@@ -66,6 +66,7 @@ def read_pairs(path: str | os.PathLike, names: Iterable[str]) -> list[tuple[str,
         raise InputError(f"--pairs: cannot read {path}: {exc}", field="pairs") from None
     known = set(names)
     pairs, seen = [], set()
+    unknown: dict[str, int] = {}  # name -> first line: every one is listed, not the first only
     for number, line in enumerate(text.splitlines(), start=1):
         line = line.strip()
         if not line or line.startswith("#"):
@@ -76,15 +77,22 @@ def read_pairs(path: str | os.PathLike, names: Iterable[str]) -> list[tuple[str,
             raise InputError(f"{where}: expected two image names separated by a space, got "
                              f"{line[:120]!r}", field="pairs")
         a, b = parts
-        for name in (a, b):
-            if name not in known:
-                raise InputError(f"{where}: no image {name!r} in the images folder", field="pairs")
+        missing = [n for n in (a, b) if n not in known]
+        for name in missing:
+            unknown.setdefault(name, number)
+        if missing:
+            continue
         if a == b:
             raise InputError(f"{where}: an image paired with itself ({a!r})", field="pairs")
         key = (a, b) if a < b else (b, a)
         if key not in seen:
             seen.add(key)
             pairs.append((a, b))
+    if unknown:
+        listed = ", ".join(f"{n!r} (line {line})" for n, line in list(unknown.items())[:10])
+        more = f" and {len(unknown) - 10} more" if len(unknown) > 10 else ""
+        raise InputError(f"{path}: {len(unknown)} image name(s) not in the images folder: "
+                         f"{listed}{more}", field="pairs")
     if not pairs:
         raise InputError(f"{path}: no pairs in the file", field="pairs")
     return pairs

@@ -28,14 +28,38 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
-from ..errors import A2PMError, ConfigError
+from ..errors import A2PMError, ConfigError, InputError
 from ._io import Camera, PairStore
-from .engines import local_descriptors, pipeline_stats, prepare_options
+from .engines import local_descriptors, pipeline_stats, prepare_options, skip
 from .match import progress_bar
 
-__all__ = ["RayEngine", "MatchActor"]
+__all__ = ["RayEngine", "MatchActor", "check_reachable", "ACTOR_RESTARTS"]
 
 log = logging.getLogger(__name__)
+
+
+#: how often an actor is restarted (and its call retried) after its process died; choice:
+#: a flaky node is survived, a call that kills every worker it meets is not retried forever
+ACTOR_RESTARTS = 3
+
+
+def check_reachable(address: str | None, timeout_s: float = 5.0) -> None:
+    """A clear error before any work when ``address`` (``host:port`` or ``ray://host:port``)
+    does not answer; ``None``, ``local`` and ``auto`` are left to ``ray.init``."""
+    import socket
+    address = address or os.environ.get("RAY_ADDRESS") or None
+    if address in (None, "local", "auto"):
+        return
+    hostport = address.split("://", 1)[1] if "://" in address else address
+    host, _, port = hostport.rpartition(":")
+    if not host or not port.isdigit():
+        raise ConfigError(f"--address: expected auto, host:port or ray://host:port, got "
+                          f"{address!r}", field="address")
+    try:
+        socket.create_connection((host, int(port)), timeout=timeout_s).close()
+    except OSError as exc:
+        raise A2PMError(f"--address {address}: the Ray cluster does not answer ({exc}); "
+                        "is `ray start --head` running there?") from None
 
 
 class MatchActor:
@@ -58,10 +82,15 @@ class MatchActor:
         return decode_image(data, field=f"image {name}", name=name)
 
     def prepare(self, name: str, data: bytes, descriptors: bool):
-        image = self._image(name, data)
+        """``(name, descriptors or None, None)``, or ``(name, None, reason)`` for a file that
+        does not decode (the driver skips it)."""
+        try:
+            image = self._image(name, data)
+        except InputError as exc:
+            return name, None, exc.message
         self.pipeline.prepare(image, **prepare_options(self.options))
         return name, (local_descriptors(self.pipeline, image, self.options)
-                      if descriptors else None)
+                      if descriptors else None), None
 
     def match(self, name0: str, data0: bytes, name1: str, data1: bytes):
         from .match import match_rotated, record_from_pipeline
@@ -120,7 +149,10 @@ class RayEngine:
         # LightGlue gains little past 2 threads); --workers sets the count, the CPUs shared
         workers = self.workers or max(1, cpus // 2)
         per_actor = max(1, cpus // workers)
-        remote = ray.remote(num_cpus=per_actor, max_restarts=0)(MatchActor)
+        # a worker process that dies (killed, out of memory, its node gone) is started again
+        # and its call retried on it: the run goes on (max_restarts, max_task_retries)
+        remote = ray.remote(num_cpus=per_actor, max_restarts=ACTOR_RESTARTS,
+                            max_task_retries=ACTOR_RESTARTS)(MatchActor)
         self._actors = [remote.remote(self.options, self.cameras, self.rotations,
                                       self.rotation_min_inliers, per_actor, self.cache_dir,
                                       self.redis_url) for _ in range(workers)]
@@ -161,17 +193,20 @@ class RayEngine:
 
     # -- the engine's two steps ----------------------------------------------------------
     def prepare(self, names: Sequence[str], descriptors: bool = False
-                ) -> dict[str, np.ndarray] | None:
+                ) -> tuple[dict[str, np.ndarray] | None, dict[str, str]]:
         self._start()
         out: dict[str, np.ndarray] = {}
+        skipped: dict[str, str] = {}
 
         def keep(result):
-            name, desc = result
-            if descriptors:
+            name, desc, error = result
+            if error is not None:
+                skipped[name] = skip(name, InputError(error))
+            elif descriptors:
                 out[name] = np.asarray(desc)
         self._run([("prepare", (n, self._ref(n), descriptors)) for n in names],
                   "a2pm: images", "image", keep)
-        return out if descriptors else None
+        return (out if descriptors else None), skipped
 
     def match(self, todo: Sequence[tuple[str, str]], store: PairStore) -> int:
         self._start()

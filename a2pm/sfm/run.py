@@ -105,7 +105,13 @@ def _prepare(conf, images, out, cameras, pairs, exhaustive, sequential, retrieva
     names = pairs_step.list_images(images)
     fixed = pairs_step.select(names, pairs, exhaustive, sequential, retrieval)
     used = names if retrieval is not None else sorted({n for p in fixed for n in p})
-    sizes = {n: image_size(images / n, n) for n in used}
+    sizes, skipped = _readable(images, used)
+    used = [n for n in used if n not in skipped]
+    fixed = [p for p in fixed if p[0] not in skipped and p[1] not in skipped]
+    if len(used) < 2 or (not fixed and retrieval is None):
+        raise InputError(f"--images: {len(used)} readable image(s) left to pair in {images}"
+                         + "".join(f"; skipped {n}: {why}" for n, why in list(skipped.items())[:5]),
+                         field="images")
     cams = read_cameras(cameras, images, used) if cameras else None
     for n in used if cams else ():
         if (cams[n].width, cams[n].height) != sizes[n]:
@@ -127,7 +133,30 @@ def _prepare(conf, images, out, cameras, pairs, exhaustive, sequential, retrieva
         settings.update(rotations=list(rotations),
                         rotation_min_inliers=conf["rotation_min_inliers"])
     check_settings(out, settings, overwrite)
-    return images, out, fixed, used, sizes, cams, options
+    return images, out, fixed, used, sizes, cams, options, skipped
+
+
+def _readable(images: Path, names) -> tuple[dict, dict]:
+    """Each image's size from its header, and the images skipped, with the reason: a file
+    that is not a readable image, or a second copy of an image already in the list (the
+    same bytes: a pair of the two would have no baseline).  A warning names each one; the
+    run goes on without them (a bad file among thousands must not end the run)."""
+    import hashlib
+    sizes, skipped, seen = {}, {}, {}
+    for n in names:
+        try:
+            sizes[n] = image_size(images / n, n)
+            digest = hashlib.blake2b((images / n).read_bytes(), digest_size=16).hexdigest()
+        except (InputError, OSError) as exc:
+            skipped[n] = exc.message if isinstance(exc, InputError) else str(exc)
+            continue
+        if digest in seen:
+            skipped[n] = f"the same file content as {seen[digest]}"
+        else:
+            seen[digest] = n
+    for n, why in skipped.items():
+        log.warning("skipped image %s: %s", n, why)
+    return sizes, skipped
 
 
 def _engine(engine, conf, images, options, cams, server, address, workers, progress, pipeline,
@@ -182,7 +211,10 @@ def match_pairs(conf: str | Mapping | None, images: str | os.PathLike, out: str 
     matches only the pairs not stored yet, and writes the same files."""
     t0 = time.perf_counter()
     conf = resolve_conf(conf)
-    images, out, fixed, used, sizes, cams, options = _prepare(
+    if engine == "ray" and not server:  # an unreachable cluster fails before any work
+        from .ray_engine import check_reachable
+        check_reachable(address)
+    images, out, fixed, used, sizes, cams, options, skipped = _prepare(
         conf, images, out, cameras, pairs, exhaustive, sequential, retrieval, overwrite)
     store = PairStore(out)
     timings = {}
@@ -193,17 +225,20 @@ def match_pairs(conf: str | Mapping | None, images: str | os.PathLike, out: str 
             pair_list, todo = fixed, [p for p in fixed if not store.has(*p)]
             t = time.perf_counter()
             if retrieval is not None:
-                descriptors = runner.prepare(used, descriptors=True)
+                descriptors, bad = runner.prepare(used, descriptors=True)
+                skipped.update(bad)
                 nearest = pairs_step.retrieval_pairs(
-                    descriptors, retrieval, {k: options[k] for k in ("matcher", "size")},
-                    retrieval_conf)
+                    {n: d for n, d in descriptors.items() if n not in bad}, retrieval,
+                    {k: options[k] for k in ("matcher", "size")}, retrieval_conf)
                 pair_list = pairs_step.union(fixed, nearest)
-                todo = [p for p in pair_list if not store.has(*p)]
-                if runner.name != "server":  # the pairs' images are prepared already
-                    timings["images"] = time.perf_counter() - t
             elif todo and runner.name != "server":
-                runner.prepare(sorted({n for p in todo for n in p}))
+                skipped.update(runner.prepare(sorted({n for p in todo for n in p}))[1])
+            if "images" not in timings and runner.name != "server":
                 timings["images"] = time.perf_counter() - t
+            # an image that failed its own step (a file that does not decode) leaves with
+            # its pairs, named in the answer; the rest go on
+            pair_list = [p for p in pair_list if p[0] not in skipped and p[1] not in skipped]
+            todo = [p for p in pair_list if not store.has(*p)]
             if len(todo) < len(pair_list):
                 log.info("%d of %d pairs already matched in %s", len(pair_list) - len(todo),
                          len(pair_list), out)
@@ -225,7 +260,7 @@ def match_pairs(conf: str | Mapping | None, images: str | os.PathLike, out: str 
             "n_skipped": len(pair_list) - len(todo), "match_seconds": match_s,
             "pairs_per_second": len(todo) / match_s if todo and match_s > 0 else None,
             "seconds": time.perf_counter() - t0, "timings": timings, "engine": runner.name,
-            "workers": workers,
+            "workers": workers, "skipped_images": skipped,
             "intrinsics": cams and {n: cams[n] for n in used}, **counts}
 
 
@@ -242,6 +277,7 @@ def sfm(conf: str | Mapping | None, images: str | os.PathLike, out: str | os.Pat
     mapping_s = time.perf_counter() - t_map
     summary = reconstruction.summarize(model, done["images"], done["n_pairs"],
                                        time.perf_counter() - t0, cams)
+    summary["skipped_images"] = done["skipped_images"]  # name -> why
     # seconds per stage: images (per-image work), pairs, export, mapping
     summary["timings"] = {k: round(v, 3) for k, v in {**done["timings"],
                                                       "mapping": mapping_s}.items()}

@@ -628,6 +628,18 @@ def test_bench_against_match_calls_and_alignment(built, images, fountain, pipeli
     assert sum(v for k, v in stages.items() if k != "total") <= stages["total"] + 1e-3
     a = bench_alignment(built, fountain / "cameras.jsonl", rows)
     assert [r["name"] for r in a["database"]] == NAMES[0::2] and len(a["queries"]) == 3
+    assert out["n_judged"] == 3 and out["not_judged"] is None
+    # a cameras file with the queries' truth only: the queries still count as localized,
+    # and the answer says why their positions cannot be judged (no zeros, no silence)
+    only = tmp_path / "queries.jsonl"
+    only.write_text("".join(line + "\n" for line in
+                            (fountain / "cameras.jsonl").read_text().splitlines()
+                            if line.strip() and any(n in line for n in NAMES[1::2])))
+    (tmp_path / "images").symlink_to(fountain / "images")
+    out = bench_localize(built, images, [only], conf=LOC, subset="odd", pipeline=pipeline,
+                         progress=False)
+    assert out["n_queries"] == out["n_localized"] == 3 and out["n_judged"] == 0
+    assert "cannot be aligned" in out["not_judged"] and out["position_error_median"] is None
     assert a["database_position_error_centres_fit_median"] < POSITION_BOUND_M
     assert a["queries_rotation_error_deg_centres_fit_median"] <= ROTATION_BOUND_DEG
     assert len(a["database_centres_singular_values"]) == 3 and a["fits_angle_deg"] >= 0

@@ -75,8 +75,10 @@ def test_pair_lists(fountain, tmp_path):
     pf.write_text("0000.jpg 0001.jpg\n0000.jpg\n")
     with pytest.raises(InputError, match=r"p\.txt line 2: expected two image names"):
         read_pairs(pf, names)
-    pf.write_text("0000.jpg 0001.jpg\n0001.jpg 0002.jpg\n0003.jpg 9999.jpg\n")
-    with pytest.raises(InputError, match=r"line 3: no image '9999\.jpg'"):
+    pf.write_text("0000.jpg 0001.jpg\n0001.jpg 0002.jpg\n0003.jpg 9999.jpg\n"
+                  "x.jpg 0000.jpg\n9999.jpg 0001.jpg\n")
+    with pytest.raises(InputError, match=r"2 image name\(s\) not in the images folder: "
+                                         r"'9999\.jpg' \(line 3\), 'x\.jpg' \(line 4\)$"):
         read_pairs(pf, names)
 
 
@@ -310,7 +312,7 @@ def test_bad_input_one_line_exit_2_nothing_written(fountain, tmp_path, capsys):
     fails("sfm", "--images", fountain / "images", "--pairs", pf, expect="p.txt line 2")
     pf.write_text("0000.jpg 0001.jpg\n0001.jpg missing.jpg\n")
     fails("sfm", "--images", fountain / "images", "--pairs", pf,
-          expect="line 2: no image 'missing.jpg'")
+          expect="not in the images folder: 'missing.jpg' (line 2)")
     bad = tmp_path / "bad"
     bad.mkdir()
     (bad / "broken.jpg").write_bytes(b"not a jpeg at all")
@@ -544,3 +546,29 @@ def test_a_second_run_on_the_same_folder_is_refused(fountain, tmp_path):
         holder.wait()
     with PairStore(out).lock():  # freed by the kernel
         pass
+
+
+def test_unreadable_truncated_and_duplicate_images_are_skipped_not_fatal(fountain, tmp_path,
+                                                                          caplog):
+    """A folder with a file that is no image, a JPEG cut in half (its header reads, its
+    pixels do not) and a second copy of an image: each skipped with a warning naming it,
+    listed in the answer with its pairs left out; the other pairs matched and exported."""
+    images = tmp_path / "images"
+    images.mkdir()
+    for i in range(4):
+        os.symlink(fountain / "images" / f"{i:04d}.jpg", images / f"{i:04d}.jpg")
+    (images / "0001b.jpg").write_bytes((fountain / "images" / "0001.jpg").read_bytes())
+    (images / "0002x.jpg").write_bytes((fountain / "images" / "0002.jpg").read_bytes()[:20000])
+    (images / "notes.jpg").write_text("not an image")
+    conf = {"matcher": "sift", "size": 320}
+    with caplog.at_level("WARNING"):
+        done = match_pairs(conf, images, tmp_path / "out", sequential=2, progress=False)
+    skipped = done["skipped_images"]
+    assert set(skipped) == {"0001b.jpg", "0002x.jpg", "notes.jpg"}, skipped
+    assert "the same file content as 0001.jpg" in skipped["0001b.jpg"]
+    assert "cannot decode" in skipped["0002x.jpg"] and "cannot read" in skipped["notes.jpg"]
+    for name in skipped:
+        assert any(name in r.getMessage() and r.levelname == "WARNING" for r in caplog.records)
+    pairs = [tuple(x.split()) for x in (tmp_path / "out" / "pairs.txt").read_text().splitlines()]
+    assert pairs and not {n for p in pairs for n in p} & set(skipped)
+    assert done["n_pairs"] == len(pairs) == done["n_matched"] and done["images"] == 4
