@@ -88,7 +88,7 @@ def bench_sfm(sets: Sequence[str | Path], conf=None, pair_kw: Mapping | None = N
     ``pair_kw``: the pairs, as :func:`a2pm.sfm.match_pairs` takes them (default
     ``{"exhaustive": True}``); ``work``: where the run folders are kept (default: a temporary
     folder, removed at the end).  Every set and setting is checked before any work."""
-    from ..sfm.run import match_pairs, resolve_conf
+    from ..sfm.run import resolve_conf
 
     conf = resolve_conf(conf)
     pair_kw = {k: v for k, v in (pair_kw or {}).items() if v is not None and v is not False}

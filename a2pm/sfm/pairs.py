@@ -16,6 +16,7 @@ from typing import Callable, Iterable, Mapping, Sequence
 import numpy as np
 
 from ..errors import InputError
+from ..text_files import word_lines
 
 __all__ = ["IMAGE_SUFFIXES", "list_images", "exhaustive_pairs", "sequential_pairs", "read_pairs",
            "retrieval_pairs", "union", "check_count", "select", "main"]
@@ -67,11 +68,7 @@ def read_pairs(path: str | os.PathLike, names: Iterable[str]) -> list[tuple[str,
     known = set(names)
     pairs, seen = [], set()
     unknown: dict[str, int] = {}  # name -> first line: every one is listed, not the first only
-    for number, line in enumerate(text.splitlines(), start=1):
-        line = line.strip()
-        if not line or line.startswith("#"):
-            continue
-        parts = line.split()
+    for number, line, parts in word_lines(text):
         where = f"{path} line {number}"
         if len(parts) != 2:
             raise InputError(f"{where}: expected two image names separated by a space, got "

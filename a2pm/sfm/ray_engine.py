@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import logging
 import os
+import sys
 from pathlib import Path
 from typing import Mapping, Sequence
 
@@ -124,6 +125,7 @@ class RayEngine:
         self._actors: list = []
         self._refs: dict[str, object] = {}
         self._started_local = False
+        self._stdout = None
 
     # -- the cluster -----------------------------------------------------------------
     def _start(self) -> None:
@@ -134,6 +136,9 @@ class RayEngine:
         except ImportError:
             raise ConfigError("--engine ray needs Ray (pip install 'ray[serve]')",
                               field="engine") from None
+        # Ray prints its own notices (a task retried, a worker died) on the driver's stdout;
+        # they go to stderr while the engine runs, so the command's stdout stays its answer
+        self._stdout, sys.stdout = sys.stdout, sys.stderr
         if not ray.is_initialized():
             try:
                 # "local": a cluster of this run's own (never one that `ray start` left)
@@ -220,6 +225,8 @@ class RayEngine:
         return ray.get([a.stats.remote() for a in self._actors]) if self._actors else []
 
     def close(self) -> None:
+        if self._stdout is not None:
+            sys.stdout, self._stdout = self._stdout, None
         if not self._actors and not self._started_local:
             return
         import ray

@@ -158,7 +158,7 @@ def test_chain_gives_tracks_of_length_three(chain):
     assert set(json.loads((out / "summary.json").read_text())) == {
         "n_images", "n_registered", "n_points3d", "mean_reprojection_error_px",
         "mean_track_length", "n_pairs", "seconds", "position_error_median",
-        "rotation_error_median_deg", "registered_names", "timings"}
+        "rotation_error_median_deg", "registered_names", "timings", "skipped_images"}
     assert set(summary["timings"]) == {"images", "pairs", "export", "mapping"}
     assert all(v >= 0 for v in summary["timings"].values())
 

@@ -153,7 +153,8 @@ def test_a_worker_killed_mid_run_is_restarted_and_the_run_completes(ray_head, da
         if proc.poll() is None:
             proc.kill()
     assert proc.returncode == 0, stderr[-3000:]
-    report = json.loads(stdout)
+    report = json.loads(stdout)  # Ray's notices of the dead worker went to stderr
+    assert "retried" in stderr or "died" in stderr
     assert report["n_pairs"] == 28 == report["n_matched"] and report["verified_pairs"] >= 20
     assert victims[0] not in {w["pid"] for w in report["workers"]}  # its successor answered
 
