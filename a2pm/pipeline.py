@@ -271,6 +271,7 @@ class Pipeline:
         pm = self._part("matcher", matcher or self.conf["matcher"], matcher_conf)
         am = None if area == "none" else self._part("area", area, area_conf)
         size = size or self.conf["size"]
+        segmenter_conf = self._segmenter_conf(pm, segmenter, segmenter_conf)
         graph, timer, hit = self._per_image(image, am, pm, size, segmenter, segmenter_conf,
                                             None if am is None else self._fusion(size, fusion_conf))
         if timings is not None:
@@ -301,6 +302,19 @@ class Pipeline:
                               GRAPH_VERSION)
             data, _ = self.cache.get_or_compute(key, lambda: build().to_dict())
             return AreaGraph.from_dict(data), hit
+
+    def _segmenter_conf(self, pm, segmenter: str | None,
+                        conf: Mapping[str, Any] | None) -> Mapping[str, Any] | None:
+        """``conf`` with the point matcher's CPU preset (``cpu_segmenter_preset``) when the
+        caller names no preset, the pipeline runs on the CPU (a GPU keeps the segmenter's
+        own default, "quality") and the segmenter has that preset."""
+        from .segmentation.registry import SEGMENTERS
+        preset = pm.cpu_segmenter_preset
+        cls = SEGMENTERS.get(segmenter or self.conf["segmenter"])
+        if preset is None or self.device.type != "cpu" or cls is None or \
+                preset not in cls.presets or (conf and conf.get("preset") is not None):
+            return conf
+        return {**(conf or {}), "preset": preset}
 
     def _per_image(self, image: np.ndarray, am, pm, size: int, segmenter, segmenter_conf,
                    fusion: AreaFusion | None = None):
@@ -343,6 +357,7 @@ class Pipeline:
         pm = self._part("matcher", options.matcher, matcher_conf)
         am = None if options.area in ("none", "auto") else \
             self._part("area", options.area, area_conf)
+        segmenter_conf = self._segmenter_conf(pm, segmenter, segmenter_conf)
         timer = _Timer()
         hits: dict[str, bool] = {}
         prepared = self._prepare_pair(image0, image1, am, pm, options.size,

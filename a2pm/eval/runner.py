@@ -88,6 +88,10 @@ def evaluate_set(evalset: EvalSet, matcher: PointMatcher, size: int = 640, area:
         pipeline = Pipeline(device=matcher.device)
     segmenter = None  # built here too: its settings checked before any work, then recorded
     if area != "none":
+        # the settings the pipeline segments with for this matcher (its CPU preset), named
+        # here so that the untimed prepare below caches the segmentation the match uses
+        segmenter_conf = pipeline._segmenter_conf(
+            pipeline._part("matcher", matcher.name, dict(matcher.conf)), None, segmenter_conf)
         segmenter = get_segmenter(pipeline.conf["segmenter"], segmenter_conf, pipeline.device)
 
     def run(image0, image1, pair):

@@ -122,6 +122,9 @@ class PointMatcher:
     #: "extract" (each crop a new image) or "shared" (the keypoints of the image's own
     #: features inside the crop, a2pm.fusion.shared)
     crop_features: ClassVar[str] = "extract"
+    #: the segmenter's preset for this matcher's areas on the CPU when the caller names none
+    #: (None: the segmenter's own CPU default, "fast"); measured per matcher (issue 36)
+    cpu_segmenter_preset: ClassVar[str | None] = None
 
     def __init__(self, conf: Mapping[str, Any] | None = None, device: str | torch.device = "auto",
                  cache=None):

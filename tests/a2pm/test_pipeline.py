@@ -163,3 +163,18 @@ def test_estimator_option_end_to_end(pipeline, rgbd_pair, estimator):
     f = pipeline.match(a, b, area="none", matcher="xfeat", size=480, estimator=estimator,
                        estimator_threshold=2.0)
     assert f.F.shape == (3, 3) and f.F_inliers.sum() > 50
+
+
+def test_xfeat_star_segments_with_its_own_cpu_preset(tmp_path, rgbd_pair):
+    """XFeat*'s areas use MobileSAM's balanced preset on the CPU (the LightGlue matchers keep
+    the CPU default, fast); a preset the caller names wins."""
+    image0 = rgbd_pair[0]
+    pipe = Pipeline(device="cpu", cache=Cache(tmp_path / "c"))
+    star = pipe._part("matcher", "xfeat_star", None)
+    lg = pipe._part("matcher", "xfeat_lighterglue", None)
+    assert pipe._segmenter_conf(star, None, None) == {"preset": "balanced"}
+    assert pipe._segmenter_conf(star, None, {"preset": "fast"}) == {"preset": "fast"}
+    assert pipe._segmenter_conf(lg, None, None) is None
+    pipe.prepare(image0, area="dmesa", matcher="xfeat_star", size=320)
+    segmenters = [p for p in pipe.describe() if p["kind"] == "segmenter"]
+    assert [s["conf"].get("preset") for s in segmenters] == ["balanced"], segmenters
