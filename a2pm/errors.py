@@ -56,14 +56,15 @@ class DataError(A2PMError):
 
 class ArchiveError(InputError):
     """A map archive refused (:func:`a2pm.localize.unpack`); ``reason`` says why: corrupt,
-    truncated, unsafe_path, link, oversize (HTTP 413), not_a_map, checksum, exists (409)."""
+    truncated, unsafe_path, link, oversize (HTTP 413), not_a_map, checksum, exists (409),
+    no_space (507)."""
 
     code = "invalid_archive"
 
     def __init__(self, message: str, reason: str, field: str | None = "archive"):
         super().__init__(message, field=field)
         self.reason = reason
-        self.status = {"oversize": 413, "exists": 409}.get(reason, 400)
+        self.status = {"oversize": 413, "exists": 409, "no_space": 507}.get(reason, 400)
 
     def to_dict(self) -> dict:
         return {**super().to_dict(), "reason": self.reason}

@@ -27,6 +27,7 @@ from .engine import Engine
 from .images import image_store
 from .prepare_split import SeenImages
 from .limits import Admission, BodyLimit
+from .auth import KeyRing
 from .maps import MapRegistry
 from .metrics import Metrics
 from .settings import Settings
@@ -139,12 +140,16 @@ def create_app(settings: Settings | None = None, start_pool: bool = True,
                      "max_part_size": settings.max_body_bytes},
     )
     app.state.settings = settings
+    app.state.keys = KeyRing(settings.api_key, settings.api_keys_file)  # a bad file: no start
     app.state.engine = engine
     app.state.metrics = metrics
     app.state.seen = SeenImages()
     app.state.images = image_store(settings, on_error=lambda: metrics.store_error("images"))
     app.state.maps = MapRegistry(settings.resolved_maps_dir(), settings.max_map_bytes,
-                                 grace_s=settings.deadline_s)
+                                 grace_s=settings.deadline_s,
+                                 keep_versions=settings.map_versions,
+                                 max_ratio=settings.map_max_ratio,
+                                 min_free_bytes=settings.map_min_free_bytes)
     metrics.watch_maps(lambda: len(app.state.maps.list()))
 
     @app.exception_handler(ServiceError)

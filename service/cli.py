@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import os
 import sys
+from pathlib import Path
 
 __all__ = ["register", "cmd_serve"]
 
@@ -62,6 +63,8 @@ def cmd_serve(args) -> int:
         if value is not None and value not in available_matchers():
             raise ConfigError(f"setting {name} (A2PM_{name.upper()}): unknown matcher {value!r}; "
                               f"allowed: {', '.join(available_matchers())}", field=name)
+    from .auth import KeyRing
+    KeyRing(settings.api_key, settings.api_keys_file)  # a bad keys file stops here, named
     if settings.engine == "ray":
         if settings.ray_max_replicas < settings.ray_min_replicas:
             raise ConfigError("setting ray_max_replicas (A2PM_RAY_MAX_REPLICAS) is less than "
@@ -94,3 +97,26 @@ def register(commands, bench) -> None:
                    help="engine ray: matcher replicas (fixed; autoscaling: "
                         "A2PM_RAY_MIN_REPLICAS < A2PM_RAY_MAX_REPLICAS)")
     p.set_defaults(func=cmd_serve)
+    keys = commands.add_parser("keys", help="API keys with scopes (A2PM_API_KEYS_FILE)")
+    sub = keys.add_subparsers(dest="keys", required=True)
+    new = sub.add_parser("new", help="make a random key: its hashed line appended to FILE, "
+                                     "the key printed once")
+    new.add_argument("--scope", required=True, choices=("match", "admin"),
+                     help="match: match, images, localize, info, read maps; admin: also "
+                          "upload, delete and roll back maps")
+    new.add_argument("--file", required=True, help="the keys file the service reads")
+    new.set_defaults(func=cmd_keys_new)
+
+
+def cmd_keys_new(args) -> int:
+    """Append a new key's line to the keys file (created 0600) and print the key."""
+    from .auth import new_key_line, parse_keys
+    key, line = new_key_line(args.scope)
+    path = Path(args.file)
+    if path.exists():
+        parse_keys(path.read_text(encoding="utf-8"), str(path))  # never append to a bad file
+    fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o600)
+    with os.fdopen(fd, "a", encoding="utf-8") as f:
+        f.write(line + "\n")
+    print(key)
+    return 0

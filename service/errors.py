@@ -9,8 +9,8 @@ from __future__ import annotations
 
 from a2pm.errors import A2PMError
 
-__all__ = ["ServiceError", "Unauthorized", "NotFound", "PayloadTooLarge", "UnsupportedMedia",
-           "InvalidOption", "Overloaded", "DeadlineExceeded", "WorkerDied", "NotReady",
+__all__ = ["ServiceError", "Unauthorized", "Forbidden", "NotFound", "Conflict", "PayloadTooLarge",
+           "UnsupportedMedia", "InvalidOption", "Overloaded", "DeadlineExceeded", "WorkerDied", "NotReady",
            "error_body", "from_library"]
 
 
@@ -36,8 +36,16 @@ class Unauthorized(ServiceError):
     code, status = "unauthorized", 401
 
 
+class Forbidden(ServiceError):
+    code, status = "forbidden", 403
+
+
 class NotFound(ServiceError):
     code, status = "not_found", 404
+
+
+class Conflict(ServiceError):
+    code, status = "conflict", 409
 
 
 class PayloadTooLarge(ServiceError):

@@ -1,5 +1,5 @@
-"""The localization routes: ``/v1/maps`` (upload, list), ``/v1/maps/{id}`` (read, delete)
-and ``/v1/localize``.
+"""The localization routes: ``/v1/maps`` (upload, list), ``/v1/maps/{id}`` (read with its
+versions, delete), ``/v1/maps/{id}/rollback`` and ``/v1/localize``.
 
 Maps live in the maps dir (:class:`service.maps.MapRegistry`); a query runs on a worker
 (Ray: a matcher replica) as the ``localize`` job (:mod:`service.localizers`), which loads
@@ -11,14 +11,14 @@ from __future__ import annotations
 import shutil
 import time
 
-from fastapi import APIRouter, Depends, File, Form, Request, UploadFile
+from fastapi import APIRouter, File, Form, Request, UploadFile
 from fastapi.responses import JSONResponse
 from starlette.concurrency import run_in_threadpool
 
 from .errors import InvalidInput
 from .images import decode_upload
 from .routes import (OPTIONS_SCHEMA_EXTRA, _admitted, _deadline, _finite, _image, _meta,
-                     _parse_options, require_key)
+                     _parse_options, scoped)
 from .schemas import (ErrorResponse, LocalizeOptions, LocalizeResponse, MapOut, MapsResponse,
                       MapUploadResponse)
 
@@ -34,9 +34,15 @@ def _errors(*codes) -> dict:
     what = {400: "a refused map archive (error.reason: corrupt, truncated, unsafe_path, link, "
                  "not_a_map, checksum) or a missing / empty file",
             401: "missing or wrong X-API-Key",
+            403: "the key lacks the route's scope (x-a2pm-scope: admin for map changes)",
             404: "unknown map id (field map) or image id (field image_id)",
-            409: "the map id is taken and replace is false (error.reason exists)",
-            413: "the archive (max_map_bytes) or the query image is too large",
+            409: "the map id is taken and replace is false (error.reason exists); rollback: "
+                 "no earlier version kept",
+            413: "the archive (max_map_bytes) or the query image is too large, or the "
+                 "archive unpacks past its limits (map_max_unpacked_bytes, map_max_ratio: "
+                 "GET /v1/info)",
+            507: "the maps dir's disk would keep less than map_min_free_bytes (error.reason "
+                 "no_space); the map that had the id stays",
             415: "the query is not an image the decoder reads",
             422: "unknown or malformed option (the field is named)",
             502: "the worker running the request died (it is replaced)",
@@ -50,7 +56,7 @@ def _public(summary: dict) -> dict:
 
 
 @router.post("/v1/maps", response_model=MapUploadResponse,
-             responses=_errors(400, 401, 409, 413, 422), dependencies=[Depends(require_key)],
+             responses=_errors(400, 401, 403, 409, 413, 422, 507), **scoped("admin"),
              summary="Upload a map archive (a2pm map pack)")
 async def upload_map(request: Request,
                      archive: UploadFile = File(description="the map as `a2pm map pack MAP` "
@@ -83,7 +89,7 @@ async def upload_map(request: Request,
 
 
 @router.get("/v1/maps", response_model=MapsResponse, responses=_errors(401),
-            dependencies=[Depends(require_key)], summary="The maps: id, images, reconstructions, "
+            **scoped("match"), summary="The maps: id, images, reconstructions, "
                                                          "matcher, settings")
 async def list_maps(request: Request):
     maps = await run_in_threadpool(request.app.state.maps.list)
@@ -91,20 +97,32 @@ async def list_maps(request: Request):
 
 
 @router.get("/v1/maps/{map_id}", response_model=MapOut, responses=_errors(401, 404),
-            dependencies=[Depends(require_key)], summary="One map")
+            **scoped("match"), summary="One map, with its versions")
 async def get_map(request: Request, map_id: str):
-    return _public(await run_in_threadpool(request.app.state.maps.get, map_id, "map"))
+    """The map served now (``version``, ``checksum``) and the versions kept (``history``:
+    time, source, images, images added), oldest first."""
+    return _public(await run_in_threadpool(request.app.state.maps.get, map_id, "map", True))
 
 
-@router.delete("/v1/maps/{map_id}", response_model=MapOut, responses=_errors(401, 404),
-               dependencies=[Depends(require_key)], summary="Delete a map (answers what it was)")
+@router.post("/v1/maps/{map_id}/rollback", response_model=MapOut,
+             responses=_errors(401, 403, 404, 409), **scoped("admin"),
+             summary="Go back one version of a map")
+async def rollback_map(request: Request, map_id: str):
+    """Serve the version before the current one again (atomically: a query in flight
+    finishes on the version it started with), and drop the current one. 409 when no
+    earlier version is kept (``map_versions``, GET /v1/info)."""
+    return _public(await run_in_threadpool(request.app.state.maps.rollback, map_id))
+
+
+@router.delete("/v1/maps/{map_id}", response_model=MapOut, responses=_errors(401, 403, 404),
+               **scoped("admin"), summary="Delete a map (answers what it was)")
 async def delete_map(request: Request, map_id: str):
     return _public(await run_in_threadpool(request.app.state.maps.delete, map_id))
 
 
 @router.post("/v1/localize", response_model=LocalizeResponse,
              responses=_errors(400, 401, 404, 413, 415, 422, 502, 503, 504),
-             dependencies=[Depends(require_key)], summary="Localize a query image in a map")
+             **scoped("match"), summary="Localize a query image in a map")
 async def localize(request: Request,
                    map_id: str = Form(alias="map", description="the map's id (GET /v1/maps)"),
                    image: UploadFile | None = File(None, description="the query image (as for "

@@ -17,8 +17,14 @@ An upload is unpacked into a temporary folder beside the maps dir's entries and 
 there (every member's path, every file's sha256 against ``map.json``:
 :func:`a2pm.localize.unpack`); only then is the link ``ID`` replaced, atomically
 (``os.replace`` of a new link).  A refused archive leaves nothing behind and the map
-that had its id before stays.  A replaced or deleted version's folder is removed after
-``deadline_s`` (a request that resolved it before still finishes) and at the next start.
+that had its id before stays.  A dropped version's folder (past the versions kept, rolled back, or deleted with its map) is
+removed after ``deadline_s`` (a request that resolved it before still finishes) and at the
+next start.
+
+Versions (:mod:`service.map_versions`): an upload that replaces a map keeps the version
+it replaces, up to ``keep_versions`` of them (``MAPS_DIR/.store/ID.history.json`` lists
+them); ``rollback`` points the link back at the version before, atomically as an upload
+does.  Changes of one map hold its lock, so two at once never lose one.
 
 A map's ``checksum`` is the sha256 of its ``map.json``, which holds every other file's
 sha256: the workers key their loaded :class:`a2pm.localize.Localizer` by id and checksum,
@@ -39,7 +45,8 @@ import threading
 import time
 from pathlib import Path
 
-from .errors import InvalidOption, NotFound
+from .errors import Conflict, InvalidOption, NotFound
+from .map_versions import History, map_lock
 
 __all__ = ["MapRegistry", "MAP_ID", "check_map_id"]
 
@@ -62,10 +69,14 @@ def check_map_id(value: str, field: str = "id") -> str:
 class MapRegistry:
     """The maps of one maps dir: list, resolve, add (from an uploaded archive), delete."""
 
-    def __init__(self, root: Path, max_map_bytes: int, grace_s: float = 120.0):
+    def __init__(self, root: Path, max_map_bytes: int, grace_s: float = 120.0,
+                 keep_versions: int = 3, max_ratio: float = 20.0,
+                 min_free_bytes: int = 512 * 2 ** 20):
         self.root = Path(root)
         self.max_map_bytes = max_map_bytes
+        self.max_ratio, self.min_free_bytes = max_ratio, min_free_bytes
         self.grace_s = grace_s
+        self.keep_versions = keep_versions
         self._lock = threading.Lock()
         self._manifests: dict[tuple, dict] = {}  # (path, mtime_ns, size) -> summary
 
@@ -87,8 +98,11 @@ class MapRegistry:
             if p.name.startswith(TMP) and stale(p):
                 shutil.rmtree(p, ignore_errors=True) if p.is_dir() else p.unlink(missing_ok=True)
         live = {os.path.realpath(p) for p in self.root.iterdir() if p.is_symlink()}
+        for h in (self.root / STORE).glob("*.history.json"):  # the versions kept
+            history = History.load(self.root / STORE, h.name[:-len(".history.json")])
+            live |= {os.path.realpath(self.root / STORE / v["dir"]) for v in history.versions}
         for p in (self.root / STORE).iterdir():
-            if os.path.realpath(p) not in live and stale(p):
+            if p.is_dir() and os.path.realpath(p) not in live and stale(p):
                 shutil.rmtree(p, ignore_errors=True)
         maps = self.list()
         log.info("a2pm: %d map(s) in %s", len(maps), self.root)
@@ -142,13 +156,20 @@ class MapRegistry:
                     out.append(s)
         return out
 
-    def get(self, map_id: str, field: str = "map") -> dict:
-        """The map ``map_id`` (its summary, ``path`` the folder of this version), or 404."""
+    def get(self, map_id: str, field: str = "map", history: bool = False) -> dict:
+        """The map ``map_id`` (its summary, ``path`` the folder of this version, ``version``
+        and with ``history`` the versions kept), or 404."""
         if isinstance(map_id, str) and MAP_ID.match(map_id):
             p = self.root / map_id
             if p.is_dir():
                 s = self._summary(map_id, Path(os.path.realpath(p)))
                 if s is not None:
+                    h = History.load(self.root / STORE, map_id)
+                    current = h.current if h.current and h.current["checksum"] == \
+                        s["checksum"] else None
+                    s["version"] = current["version"] if current else 1
+                    if history:
+                        s["history"] = h.public() if current else []
                     return s
         raise NotFound(f"{field}: no map has the id {map_id!r} (GET /v1/maps lists them; "
                        "upload one with POST /v1/maps)", field=field)
@@ -171,6 +192,13 @@ class MapRegistry:
         parts = [p for p in first.name.split("/") if p not in ("", ".")]
         return parts[0] if parts else None
 
+    def unpack_limits(self) -> dict:
+        """What an upload may unpack to (a2pm.localize.archive's limits; GET /v1/info)."""
+        from a2pm.localize.archive import DEFAULT_LIMITS
+        return {"max_archive_bytes": self.max_map_bytes,
+                "max_bytes": min(DEFAULT_LIMITS["max_bytes"], 4 * self.max_map_bytes),
+                "max_ratio": self.max_ratio, "min_free_bytes": self.min_free_bytes}
+
     def tmp_path(self, what: str) -> Path:
         """A fresh name beside the maps (removed at start if left behind)."""
         self.root.mkdir(parents=True, exist_ok=True)
@@ -183,9 +211,8 @@ class MapRegistry:
         :class:`a2pm.errors.ArchiveError` (nothing changed; 409 when the id is taken and
         ``replace`` is false) or 422 for an invalid id."""
         from a2pm.errors import ArchiveError
-        from a2pm.localize.archive import DEFAULT_LIMITS, unpack
-        limits = {"max_archive_bytes": self.max_map_bytes,
-                  "max_bytes": min(DEFAULT_LIMITS["max_bytes"], 4 * self.max_map_bytes)}
+        from a2pm.localize.archive import unpack
+        limits = self.unpack_limits()
         if map_id is None:
             map_id = self.archive_top(archive)
             if map_id is None:  # not a readable tar.gz: unpack says why
@@ -214,19 +241,71 @@ class MapRegistry:
             os.replace(unpacked, version)
         finally:
             shutil.rmtree(staging, ignore_errors=True)
-        with self._lock:
+        store = self.root / STORE
+        with self._lock, map_lock(store, map_id):
             replaced = link.exists() or link.is_symlink()
             if not replace and replaced:
                 shutil.rmtree(version, ignore_errors=True)
                 raise ArchiveError(f"a map with the id {map_id!r} exists", reason="exists",
                                    field="id")
-            old = self._detach(link)
-            tmp_link = self.tmp_path(f"link-{map_id}")
-            os.symlink(os.path.relpath(version, self.root), tmp_link)
-            os.replace(tmp_link, link)  # atomic: a reader sees the old map or the new one
-        if old is not None:
-            self._remove_later(old)
+            history = History.load(store, map_id)
+            self._adopt(link, history)
+            self._point(link, version)
+            _, dropped = history.add(version.name, checksum, _image_names(version), "upload",
+                                     self.keep_versions)
+            history.save()
+        for folder in dropped:
+            self._remove_later(store / folder)
         return self.get(map_id, field="id"), replaced
+
+    def _point(self, link: Path, folder: Path) -> None:
+        """Make the entry ``link`` point at ``folder``, atomically: a reader sees the old
+        version or the new one."""
+        tmp_link = self.tmp_path(f"link-{link.name}")
+        os.symlink(os.path.relpath(folder, self.root), tmp_link)
+        os.replace(tmp_link, link)
+
+    def _adopt(self, link: Path, history: History) -> None:
+        """The version ``link`` shows now, put in ``history`` when it is not its current one
+        (a map uploaded before versions were kept, or a folder put there by hand, which is
+        moved into the store: its entry becomes a link like an upload's)."""
+        if not (link.exists() or link.is_symlink()):
+            return
+        target = Path(os.path.realpath(link))
+        if history.current and os.path.realpath(self.root / STORE / history.current["dir"]) \
+                == str(target):
+            return
+        if not link.is_symlink():
+            moved = self.root / STORE / f"{link.name}.folder.{secrets.token_hex(3)}"
+            os.replace(link, moved)
+            self._point(link, moved)
+            target, source = moved, "folder"
+        else:
+            source = "upload"
+        try:
+            checksum = hashlib.sha256((target / MANIFEST).read_bytes()).hexdigest()
+        except OSError:
+            return  # not a readable map: nothing to roll back to
+        history.add(target.name, checksum, _image_names(target), source, self.keep_versions)
+
+    def rollback(self, map_id: str) -> dict:
+        """Point map ``map_id`` back at its version before the current one (404 unknown
+        map, 409 no earlier version kept); the current version is dropped."""
+        self.get(map_id)
+        link, store = self.root / map_id, self.root / STORE
+        with self._lock, map_lock(store, map_id):
+            history = History.load(store, map_id)
+            self._adopt(link, history)
+            try:
+                previous, dropped = history.rollback()
+            except LookupError:
+                raise Conflict(f"map {map_id!r} has no earlier version to go back to (it keeps "
+                               f"{self.keep_versions}; GET /v1/maps/{map_id} lists them)",
+                               field="map") from None
+            self._point(link, store / previous["dir"])
+            history.save()
+        self._remove_later(store / dropped)
+        return self.get(map_id, history=True)
 
     def _detach(self, link: Path) -> Path | None:
         """What the entry ``link`` points at now, so it can be removed once replaced; a
@@ -240,17 +319,22 @@ class MapRegistry:
         return None
 
     def delete(self, map_id: str) -> dict:
-        """Remove map ``map_id`` (404 when unknown); returns what it was."""
+        """Remove map ``map_id`` and every version it keeps (404 when unknown); returns
+        what it was."""
         summary = self.get(map_id)
-        link = self.root / map_id
-        with self._lock:
+        link, store = self.root / map_id, self.root / STORE
+        with self._lock, map_lock(store, map_id):
+            history = History.load(store, map_id)
             if link.is_symlink():
                 old = Path(os.path.realpath(link))
                 link.unlink()
             else:
                 old = self._detach(link)
-        if old is not None:
-            self._remove_later(old)
+            History.path_of(store, map_id).unlink(missing_ok=True)
+        folders = {os.path.realpath(store / v["dir"]) for v in history.versions}
+        folders |= {str(old)} if old is not None else set()
+        for folder in folders:
+            self._remove_later(Path(folder))
         return summary
 
     def _remove_later(self, path: Path) -> None:
@@ -259,3 +343,12 @@ class MapRegistry:
             time.sleep(self.grace_s)
             shutil.rmtree(path, ignore_errors=True)
         threading.Thread(target=remove, name="a2pm-map-gc", daemon=True).start()
+
+
+def _image_names(folder: Path) -> list[str]:
+    """The database images a map folder's manifest lists."""
+    try:
+        return list(json.loads((folder / MANIFEST).read_text(encoding="utf-8")).get("images")
+                    or [])
+    except (OSError, ValueError, AttributeError):
+        return []

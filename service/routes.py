@@ -13,7 +13,6 @@ from __future__ import annotations
 import json
 import math
 import re
-import secrets
 import time
 
 import numpy as np
@@ -23,7 +22,8 @@ from fastapi.security import APIKeyHeader
 from pydantic import ValidationError
 from starlette.concurrency import run_in_threadpool
 
-from .errors import InvalidInput, InvalidOption, NotFound, NotReady, Unauthorized, error_body
+from .errors import (Forbidden, InvalidInput, InvalidOption, NotFound, NotReady, Unauthorized,
+                     error_body)
 from .images import decode_upload, image_id
 from .prepare_split import SeenImages, job_record, run_match
 from .metrics import CONTENT_TYPE_LATEST
@@ -34,7 +34,9 @@ __all__ = ["router"]
 
 router = APIRouter()
 _key_header = APIKeyHeader(name="X-API-Key", auto_error=False,
-                           description="needed when the service runs with A2PM_API_KEY")
+                           description="needed when the service runs with keys "
+                                       "(A2PM_API_KEYS_FILE or A2PM_API_KEY); the route's "
+                                       "scope is its x-a2pm-scope (match or admin)")
 
 #: the options field holds JSON: its schema is MatchOptions (added to the document by the app)
 OPTIONS_SCHEMA_EXTRA = {"contentMediaType": "application/json",
@@ -43,6 +45,7 @@ OPTIONS_SCHEMA_EXTRA = {"contentMediaType": "application/json",
 _ERRORS = {code: {"model": ErrorResponse, "description": what} for code, what in (
     (400, "bad input: an empty or missing image, a malformed form"),
     (401, "missing or wrong X-API-Key"),
+    (403, "the key lacks the route's scope (x-a2pm-scope)"),
     (404, "unknown image id (or map id)"),
     (413, "body or image too large"),
     (415, "the bytes are not an image the decoder reads"),
@@ -53,11 +56,26 @@ _ERRORS = {code: {"model": ErrorResponse, "description": what} for code, what in
 )}
 
 
-def require_key(request: Request, key: str | None = Security(_key_header)) -> None:
-    expected = request.app.state.settings.api_key
-    if expected and not (key and secrets.compare_digest(key.encode(), expected.encode())):
-        raise Unauthorized("missing or wrong API key: send it in the X-API-Key header",
-                           field="X-API-Key")
+def require(scope: str):
+    """The dependency that lets a request through when its X-API-Key has ``scope``
+    (:mod:`service.auth`): 401 without a known key, 403 with one of another scope."""
+    def check(request: Request, key: str | None = Security(_key_header)) -> None:
+        ring = request.app.state.keys
+        if not ring.enabled:
+            return
+        scopes = ring.scopes_of(key)
+        if scopes is None:
+            raise Unauthorized("missing or wrong API key: send it in the X-API-Key header",
+                               field="X-API-Key")
+        if scope not in scopes:
+            raise Forbidden(f"this key's scope is {', '.join(sorted(scopes))}; this route "
+                            f"needs {scope}", field="X-API-Key")
+    return check
+
+
+def scoped(scope: str) -> dict:
+    """A route's keyword arguments for its scope: the check and the schema's x-a2pm-scope."""
+    return {"dependencies": [Depends(require(scope))], "openapi_extra": {"x-a2pm-scope": scope}}
 
 
 def _finite(x):
@@ -177,9 +195,9 @@ def _deadline(request: Request, timeout_s: float | None = None) -> float:
 
 
 @router.post("/v1/match", response_model=MatchResponse, responses=_ERRORS,
-             dependencies=[Depends(require_key)], summary="Match an image pair")
+             **scoped("match"), summary="Match an image pair")
 @router.post("/match", response_model=MatchResponse, responses=_ERRORS,
-             dependencies=[Depends(require_key)], summary="Match an image pair (alias of /v1/match)",
+             **scoped("match"), summary="Match an image pair (alias of /v1/match)",
              description="The same handler as POST /v1/match, kept for the clients that were "
                          "promised this path; POST /v1/match is the documented one.")
 async def match(request: Request,
@@ -262,7 +280,7 @@ async def match(request: Request,
 
 
 @router.post("/v1/images", response_model=ImageResponse, responses=_ERRORS,
-             dependencies=[Depends(require_key)], summary="Upload an image once, match it by id")
+             **scoped("match"), summary="Upload an image once, match it by id")
 async def upload(request: Request,
                  image: UploadFile = File(description="the image file (as for /v1/match)"),
                  area: str | None = Form(None, description="area method whose per-image products "
@@ -303,11 +321,15 @@ def limits(s) -> dict:
             "deadline_s": s.deadline_s, "queue_size": s.queue_size, "workers": s.workers,
             "capacity": s.workers + s.queue_size, "retry_after_s": s.retry_after_s,
             "image_store_bytes": s.image_store_bytes, "max_map_bytes": s.max_map_bytes,
-            "loaded_maps": s.loaded_maps}
+            "loaded_maps": s.loaded_maps, "map_versions": s.map_versions,
+            "map_max_unpacked_bytes": min(8 * 2 ** 30, 4 * s.max_map_bytes),
+            "map_max_ratio": s.map_max_ratio, "map_ratio_free_bytes": 16 * 2 ** 20,
+            "map_min_free_bytes": s.map_min_free_bytes}
 
 
-@router.get("/v1/info", response_model=InfoResponse, responses={401: _ERRORS[401]},
-            dependencies=[Depends(require_key)], summary="Matchers, area methods, limits, versions")
+@router.get("/v1/info", response_model=InfoResponse,
+            responses={401: _ERRORS[401], 403: _ERRORS[403]},
+            **scoped("match"), summary="Matchers, area methods, limits, versions")
 async def info(request: Request):
     s = request.app.state.settings
     engine = request.app.state.engine
@@ -317,7 +339,7 @@ async def info(request: Request):
                          "estimator": s.estimator},
             "limits": limits(s),
             "versions": {"a2pm": a2pm.__version__, **engine.versions()},
-            "workers": engine.describe(), "coordinates": COORDINATES, "auth": bool(s.api_key),
+            "workers": engine.describe(), "coordinates": COORDINATES, "auth": request.app.state.keys.enabled,
             "engine": engine.kind, "shared_store": "redis" if s.redis_url else None}
 
 

@@ -394,6 +394,16 @@ class LocalizeResponse(BaseModel):
     worker_pid: int | None = None
 
 
+class MapVersion(BaseModel):
+    version: int
+    checksum: str
+    created: str = Field(description="when it became a version (UTC, ISO 8601)")
+    source: str = Field(description="upload, or folder: one put in the maps dir by hand")
+    images: int = Field(description="database images")
+    images_added: list[str] = Field(description="database images it has that the version "
+                                                "before did not")
+
+
 class MapOut(BaseModel):
     id: str
     checksum: str = Field(description="sha256 of the map's map.json (which lists every "
@@ -406,6 +416,11 @@ class MapOut(BaseModel):
     settings: dict[str, Any] = Field(description="what the map was built with")
     created: str | None = None
     bytes: int = Field(description="the map's files together")
+    version: int = Field(1, description="the version served now (numbers only grow; a map "
+                                        "put in the maps dir by hand is version 1)")
+    history: list[MapVersion] | None = Field(None, description="GET /v1/maps/{id} and "
+                                             "rollback: the versions kept, oldest first, the "
+                                             "last the current one")
 
 
 class MapsResponse(BaseModel):

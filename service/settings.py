@@ -66,7 +66,12 @@ class Settings(BaseSettings):
                                             "(default: half the cores), so that its event loop "
                                             "(admission, probes, answers) keeps a core")
     api_key: str | None = Field(None, description="when set, /v1/* needs header X-API-Key "
-                                                  "(probes and /metrics stay open)")
+                                                  "(probes and /metrics stay open): this one "
+                                                  "key, with both scopes (service/auth.py)")
+    api_keys_file: Path | None = Field(None, description="keys with scopes, one 'SCOPE SHA256' a "
+                                                         "line (match, admin; a2pm keys new "
+                                                         "writes one), reloaded when it "
+                                                         "changes (service/auth.py)")
     cache_dir: Path | None = Field(None, description="content-addressed cache; default "
                                                      "$A2PM_CACHE_DIR or ~/.cache/a2pm")
     cache_size_bytes: int = Field(2 ** 30, ge=0, description="disk cache bound (diskcache default 1 GiB)")
@@ -82,6 +87,18 @@ class Settings(BaseSettings):
                                description="choice: a map archive uploaded with POST /v1/maps "
                                            "(413); ~1000 images at 1536 px with their features "
                                            "pack to ~2.5 GB, so 2 GiB holds ~800")
+    map_max_ratio: float = Field(20.0, ge=1.0, le=10000.0,
+                                 description="choice: an uploaded map archive may unpack to at "
+                                             "most this many times the compressed bytes read "
+                                             "so far, past its first 16 MiB (a gzip bomb is "
+                                             "stopped after writing 16 MiB; a real map: 1.09x)")
+    map_min_free_bytes: int = Field(512 * 2 ** 20, ge=0,
+                                    description="choice: unpacking an upload stops (507) "
+                                                "before the maps dir's disk has less free")
+    map_versions: int = Field(3, ge=1, le=100,
+                              description="choice: versions of a map kept (the current one and "
+                                          "those POST /v1/maps/{id}/rollback goes back to); an "
+                                          "upload past it drops the oldest")
     loaded_maps: int = Field(4, ge=1, le=256,
                              description="choice: maps a worker (replica) keeps loaded at once, "
                                          "least recently used out; a fountain-sized map takes "

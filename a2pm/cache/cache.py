@@ -42,7 +42,41 @@ logger = logging.getLogger(__name__)
 _LEASE_PREFIX = "lease:"
 _STAT_NAMES = ("memory_hits", "memory_misses", "disk_hits", "disk_misses", "sets",
                "corrupt", "errors", "computes", "waits", "redis_hits", "redis_misses",
-               "redis_errors")
+               "redis_errors", "dead_leases")
+
+
+def _machine() -> str:
+    """This machine and pid namespace: a lease token names its holder by it and its pid,
+    so that a waiter on the same machine can tell a dead holder at once."""
+    import socket
+    try:
+        ns = os.stat("/proc/self/ns/pid").st_ino
+    except OSError:
+        ns = 0
+    return f"{socket.gethostname()}/{ns}"
+
+
+_MACHINE = _machine()
+
+
+def _holder_dead(token) -> bool:
+    """Whether a lease ``token`` (``machine:pid:random``) names a process of this machine
+    that no longer runs (a holder elsewhere, or an older token's form: never judged dead)."""
+    if isinstance(token, bytes):
+        token = token.decode("utf-8", "replace")
+    if not isinstance(token, str):
+        return False
+    machine, _, rest = token.rpartition(":")[0].rpartition(":")
+    pid = rest
+    if machine != _MACHINE or not pid.isdigit():
+        return False
+    try:
+        os.kill(int(pid), 0)
+    except ProcessLookupError:
+        return True
+    except PermissionError:  # alive, another user's
+        return False
+    return False
 
 
 class NullCache:
@@ -368,6 +402,29 @@ class Cache(NullCache):
                     self._store.delete(_LEASE_PREFIX + key)
         self._store_call("release", release)
 
+    def _free_if_dead(self, key: str) -> bool:
+        """Drop the lease on ``key`` when its holder is a dead process of this machine (the
+        lease would keep waiters waiting until it expires); True when dropped."""
+        lease = _LEASE_PREFIX + key
+        if self._redis is not None:
+            holder = self._redis.get(lease)
+            if holder is not None and _holder_dead(holder):
+                self._redis.release(lease, holder.decode("utf-8", "replace"))
+                self._count("dead_leases")
+                return True
+
+        def drop():
+            with self._store.transact(retry=True):
+                holder = self._store.get(lease)
+                if holder is not None and _holder_dead(holder):
+                    self._store.delete(lease)
+                    return True
+            return False
+        dropped = self._store_call("lease", drop) is True
+        if dropped:
+            self._count("dead_leases")
+        return dropped
+
     def get_or_compute(self, key: str, fn: Callable[[], Any]) -> tuple[Any, bool]:
         """``(value, hit)``: the cached value, or ``fn()`` computed, stored and returned.
 
@@ -379,13 +436,15 @@ class Cache(NullCache):
         value = self._lookup(key)
         if value is not _MISSING:
             return value, True
-        token = uuid.uuid4().hex
+        token = f"{_MACHINE}:{os.getpid()}:{uuid.uuid4().hex}"
         deadline = time.monotonic() + self.lease_seconds
         waited = False
         while not self._acquire(key, token):
             if not waited:
                 self._count("waits")
                 waited = True
+            if self._free_if_dead(key):
+                continue  # its holder died (killed, crashed): take the lease now
             time.sleep(max(self.poll_seconds, 0.001))
             value = self._lookup(key, record=False)
             if value is not _MISSING:

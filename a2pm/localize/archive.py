@@ -13,7 +13,10 @@ owners and times cleared, so the same map packs to the same bytes.
   top-level folder; ``link``: a symbolic or hard link, a device, a FIFO;
 - ``oversize``: the archive, a member, the members' count or the bytes written past the
   limits (counted as the bytes are written, so a member that lies about its size in its
-  header is still stopped);
+  header is still stopped), or the bytes written more than ``max_ratio`` times the
+  compressed bytes read so far (a gzip bomb: stopped after ``ratio_free_bytes``);
+- ``no_space``: writing would leave less than ``min_free_bytes`` free on the target's disk,
+  or the disk is full (HTTP 507);
 - ``not_a_map``: no ``map.json``, or one that is not an a2pm map's;
   ``checksum``: a file's size or sha256 is not the manifest's, a listed file missing or a
   file not listed;
@@ -25,6 +28,7 @@ the manifest (every sha256), and only then renamed into place.
 
 from __future__ import annotations
 
+import errno
 import gzip
 import io
 import os
@@ -40,7 +44,7 @@ from .maps import MANIFEST, check_name, verify
 __all__ = ["pack", "unpack", "REASONS", "DEFAULT_LIMITS"]
 
 REASONS = ("corrupt", "truncated", "unsafe_path", "link", "oversize", "not_a_map", "checksum",
-           "exists")
+           "exists", "no_space")
 
 DEFAULT_LIMITS = {
     # choice: a map of ~1000 images at 1536 x 1024 with their features is ~2.5 GB
@@ -48,6 +52,17 @@ DEFAULT_LIMITS = {
     "max_bytes": 8 * 2 ** 30,     # everything extracted together
     "max_member_bytes": 2 * 2 ** 30,
     "max_members": 200_000,
+    # choice: the bytes written may reach max_ratio x the compressed bytes read so far (past
+    # the first ratio_free_bytes): a map is JPEGs, float features and COLMAP binaries, which
+    # gzip hardly shrinks (a 4-image fountain-P11 map with ALIKED features: 1.09x), while a
+    # gzip of zeros inflates ~1000x and is stopped after ratio_free_bytes (16 MiB) of
+    # writing (measured: 5 members of 1.9 GB of zeros, 9.9 MB, refused after 17.8 MB
+    # written, in 0.07 s)
+    "max_ratio": 20.0,
+    "ratio_free_bytes": 16 * 2 ** 20,
+    # choice: room left on the disk of the target while writing (a full disk fails every
+    # other write of the machine: refused before it is full, 507)
+    "min_free_bytes": 512 * 2 ** 20,
 }
 
 _CHUNK = 1 << 20
@@ -128,6 +143,12 @@ def unpack(archive: str | os.PathLike, out: str | os.PathLike, *, overwrite: boo
         raise _refuse("exists", f"{out} exists already; choose another folder")
     out.parent.mkdir(parents=True, exist_ok=True)
     staging = Path(tempfile.mkdtemp(prefix=f".tmp-{out.name}.unpack.", dir=out.parent))
+    for key in DEFAULT_LIMITS:
+        value = limits[key]
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or value < 0 or \
+                (key == "max_ratio" and value < 1):
+            raise InputError(f"archive limit {key}: expected a number >= "
+                             f"{1 if key == 'max_ratio' else 0}, got {value!r}", field="limits")
     try:
         _extract(archive, staging, limits)
         tops = [p for p in staging.iterdir()]
@@ -149,11 +170,29 @@ def unpack(archive: str | os.PathLike, out: str | os.PathLike, *, overwrite: boo
     return out
 
 
+def _check_written(written: int, raw, dest: Path, block: int, limits: dict) -> None:
+    """The limits that hold while bytes are written: the ratio to the compressed bytes read
+    so far (``raw``: the archive file under the gzip stream), the total, the free disk."""
+    if written > limits["max_bytes"]:
+        raise _refuse("oversize", f"the archive unpacks to more than {limits['max_bytes']} bytes")
+    if written > limits["ratio_free_bytes"]:
+        read = max(raw.tell(), 1)
+        if written > limits["max_ratio"] * read:
+            raise _refuse("oversize", f"the archive inflates more than {limits['max_ratio']:g} "
+                                      f"times ({written} bytes from the first {read} "
+                                      "compressed): a map does not compress so well")
+    free = shutil.disk_usage(dest).free
+    if free - block < limits["min_free_bytes"]:
+        raise _refuse("no_space", f"the disk of the maps has {free} bytes free; unpacking on "
+                                  f"would leave less than {limits['min_free_bytes']}")
+
+
 def _extract(archive: Path, dest: Path, limits: dict) -> None:
     written = members = 0
     top = None
     try:
-        with tarfile.open(archive, mode="r:gz") as tar:
+        with open(archive, "rb") as raw, gzip.GzipFile(fileobj=raw, mode="rb") as gz, \
+                tarfile.open(fileobj=gz, mode="r:") as tar:
             for info in tar:  # streaming: a member at a time, nothing trusted from headers
                 members += 1
                 if members > limits["max_members"]:
@@ -186,9 +225,11 @@ def _extract(archive: Path, dest: Path, limits: dict) -> None:
                             break
                         n += len(block)
                         written += len(block)
-                        if n > limits["max_member_bytes"] or written > limits["max_bytes"]:
-                            raise _refuse("oversize", f"the archive unpacks to more than "
-                                                      f"{limits['max_bytes']} bytes")
+                        if n > limits["max_member_bytes"]:
+                            raise _refuse("oversize", f"archive member {info.name!r} unpacks "
+                                                      f"to more than "
+                                                      f"{limits['max_member_bytes']} bytes")
+                        _check_written(written, raw, dest, len(block), limits)
                         f.write(block)
                 if n != info.size:
                     raise _refuse("truncated", f"archive member {info.name!r} ends after {n} "
@@ -196,7 +237,7 @@ def _extract(archive: Path, dest: Path, limits: dict) -> None:
             # tar stops at a block of zeros; the rest of the stream must be zeros too, and
             # reading it to its end checks gzip's CRC and length (damage after that point)
             while True:
-                block = tar.fileobj.read(_CHUNK)
+                block = gz.read(_CHUNK)
                 if not block:
                     break
                 if block.strip(b"\0"):
@@ -207,7 +248,13 @@ def _extract(archive: Path, dest: Path, limits: dict) -> None:
     except (EOFError, gzip.BadGzipFile) as exc:
         reason = "truncated" if isinstance(exc, EOFError) else "corrupt"
         raise _refuse(reason, f"the archive is {reason} ({exc})") from None
-    except (tarfile.TarError, zlib.error, OSError, io.UnsupportedOperation) as exc:
+    except OSError as exc:
+        if exc.errno in (errno.ENOSPC, errno.EDQUOT):
+            raise _refuse("no_space", f"the disk of the maps is full ({exc.strerror})") from None
+        text = str(exc)
+        reason = "truncated" if "unexpected end" in text or "end of" in text.lower() else "corrupt"
+        raise _refuse(reason, f"the archive is {reason}: {text or type(exc).__name__}") from None
+    except (tarfile.TarError, zlib.error, io.UnsupportedOperation) as exc:
         text = str(exc)
         reason = "truncated" if "unexpected end" in text or "end of" in text.lower() else "corrupt"
         raise _refuse(reason, f"the archive is {reason}: {text or type(exc).__name__}") from None

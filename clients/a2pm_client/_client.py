@@ -198,6 +198,10 @@ class Client(BaseClient):
     def get_map(self, id: str) -> MapInfo:
         return MapInfo.from_json(self._request("GET", f"/v1/maps/{id}"))
 
+    def rollback_map(self, id: str) -> MapInfo:
+        """Serve the map's version before the current one again (A2PMError 409: none kept)."""
+        return MapInfo.from_json(self._request("POST", f"/v1/maps/{id}/rollback"))
+
     def delete_map(self, id: str) -> MapInfo:
         """Delete map ``id`` (NotFound when there is none); returns what it was."""
         return MapInfo.from_json(self._request("DELETE", f"/v1/maps/{id}"))
@@ -361,6 +365,9 @@ class AsyncClient(BaseClient):
 
     async def get_map(self, id: str) -> MapInfo:
         return MapInfo.from_json(await self._request("GET", f"/v1/maps/{id}"))
+
+    async def rollback_map(self, id: str) -> MapInfo:
+        return MapInfo.from_json(await self._request("POST", f"/v1/maps/{id}/rollback"))
 
     async def delete_map(self, id: str) -> MapInfo:
         return MapInfo.from_json(await self._request("DELETE", f"/v1/maps/{id}"))

@@ -128,7 +128,10 @@ class MatchResult:
 @dataclass(frozen=True)
 class MapInfo:
     """A map of the service (``GET /v1/maps``): ``id``, ``checksum`` (sha256 of its map.json),
-    ``images`` (database images), ``reconstructions``, ``matcher``, ``size``, ``settings``."""
+    ``images`` (database images), ``reconstructions``, ``matcher``, ``size``, ``settings``,
+    ``version`` (the one served) and, from ``get_map`` and ``rollback_map``, ``history``: the
+    versions kept, oldest first (dicts: version, checksum, created, source, images,
+    images_added)."""
 
     id: str
     checksum: str
@@ -140,12 +143,16 @@ class MapInfo:
     created: Optional[str] = None
     bytes: int = 0
     replaced: Optional[bool] = None  # upload_map: a map with this id was replaced
+    version: int = 1
+    history: Optional[tuple] = None
 
     @classmethod
     def from_json(cls, d: dict) -> "MapInfo":
+        history = d.get("history")
         return cls(d["id"], d["checksum"], int(d["images"]), tuple(d.get("reconstructions", ())),
                    d.get("matcher"), d.get("size"), dict(d.get("settings") or {}),
-                   d.get("created"), int(d.get("bytes", 0)), d.get("replaced"))
+                   d.get("created"), int(d.get("bytes", 0)), d.get("replaced"),
+                   int(d.get("version", 1)), None if history is None else tuple(history))
 
 
 @dataclass(frozen=True)

@@ -404,18 +404,19 @@ def test_a_living_holder_keeps_its_lease_past_the_ttl(tmp_path):
     cache.close()
 
 
-def test_a_killed_holder_frees_its_key_within_the_ttl(tmp_path):
+def test_a_killed_holder_on_this_machine_frees_its_key_at_once(tmp_path):
+    """The lease names its holder (machine, pid): a waiter on the same machine sees that the
+    holder is gone and takes the key without waiting for the lease to expire (here 60 s)."""
     import os
     import signal
-    cache, key, proc = _start_holder(tmp_path, seconds=600.0, ttl=1.0)
-    time.sleep(2.0)  # two ttls: the lease is still held (renewed), not expired
+    cache, key, proc = _start_holder(tmp_path, seconds=600.0, ttl=60.0)
     assert cache._store.get("lease:" + key) is not None
     os.kill(proc.pid, signal.SIGKILL)
     proc.join(30)
     t0 = time.monotonic()
     value, hit = cache.get_or_compute(key, lambda: _expected(1))
     waited = time.monotonic() - t0
-    assert not hit and value["seed"] == 1
-    assert waited < 1.0 + 5.0, waited  # the ttl (and polling), not lease_seconds' 120 s
-    assert cache.get(key)["seed"] == 1
+    assert not hit and value["seed"] == 1 and cache.counters()["dead_leases"] == 1
+    assert waited < 30.0, waited  # not the lease's 60 s
+    # a living holder's lease is never taken: the other test above waits for its value
     cache.close()

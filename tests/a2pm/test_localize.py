@@ -6,6 +6,7 @@ input of the issue."""
 
 from __future__ import annotations
 
+import gzip
 import io
 import json
 import shutil
@@ -531,6 +532,56 @@ def test_oversize_archive_and_existing_target(built, tmp_path):
     with pytest.raises(ArchiveError) as e:
         unpack(good, first)
     assert e.value.reason == "exists"
+
+
+def _zeros_bomb(path, members: int, size: int):
+    """A gzip'd tar of ``members`` files of ``size`` zero bytes (~1000x smaller packed)."""
+    class Zeros(io.RawIOBase):
+        def __init__(self, n):
+            self.n = n
+
+        def readable(self):
+            return True
+
+        def readinto(self, b):
+            k = min(len(b), self.n)
+            b[:k] = bytes(k)
+            self.n -= k
+            return k
+    with gzip.open(path, "wb", compresslevel=9) as gz, tarfile.open(fileobj=gz, mode="w") as tar:
+        for i in range(members):
+            ti = tarfile.TarInfo(f"m/part{i}.bin")
+            ti.size = size
+            tar.addfile(ti, io.BufferedReader(Zeros(size), 1 << 20))
+    return path
+
+
+def test_a_gzip_bomb_is_stopped_while_it_streams(built, tmp_path, monkeypatch):
+    """Two members of 512 MiB of zeros (about 1 MB packed): refused by the ratio limit after
+    about ratio_free_bytes of writing, nothing left; a real map's archive passes; a disk
+    that would fill is refused with no_space (507); nonsense limits are named."""
+    from a2pm.localize import archive as archive_module
+    bomb = _zeros_bomb(tmp_path / "bomb.tar.gz", 2, 512 * 2 ** 20)
+    assert bomb.stat().st_size < 2 * 2 ** 20
+    written = []
+    real_check = archive_module._check_written
+    monkeypatch.setattr(archive_module, "_check_written",
+                        lambda n, *a: (written.append(n), real_check(n, *a)))
+    with pytest.raises(ArchiveError) as e:
+        unpack(bomb, tmp_path / "out" / "m")
+    assert e.value.reason == "oversize" and e.value.status == 413
+    assert "inflates more than 20 times" in e.value.message
+    assert max(written) <= 32 * 2 ** 20  # a bounded amount written before the refusal
+    assert not (tmp_path / "out" / "m").exists() and not list((tmp_path / "out").iterdir())
+    good = pack(built, tmp_path / "good.tar.gz")
+    assert unpack(good, tmp_path / "real").is_dir()
+    with pytest.raises(ArchiveError) as e:
+        unpack(good, tmp_path / "full", limits={"min_free_bytes": 2 ** 62})
+    assert e.value.reason == "no_space" and e.value.status == 507
+    assert not (tmp_path / "full").exists()
+    for bad in ({"max_ratio": 0.5}, {"min_free_bytes": -1}, {"max_bytes": "many"}):
+        with pytest.raises(InputError, match=f"archive limit {next(iter(bad))}"):
+            unpack(good, tmp_path / "never", limits=bad)
 
 
 def test_damaged_map_folder(built, tmp_path):

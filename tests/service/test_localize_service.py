@@ -303,6 +303,52 @@ def test_replace_and_delete(http, uploaded, archive, variant, fountain, truth):
     assert [m["id"] for m in http.get("/v1/maps").json()["maps"]] == ["fountain"]
 
 
+def test_versions_history_and_rollback(server, http, uploaded, archive, variant, fountain,
+                                       truth):
+    """Each upload of an id is a version kept beside the old; rollback serves the one before
+    (queries then run on it), numbers only grow, at most map_versions are kept, and two
+    uploads at once both land (the map's lock: no lost update)."""
+    from concurrent.futures import ThreadPoolExecutor
+    v1 = _upload(http, archive, "versioned").json()
+    v2 = _upload(http, variant, "versioned").json()
+    assert (v1["version"], v2["version"]) == (1, 2) and v2["replaced"] is True
+    one = http.get("/v1/maps/versioned").json()
+    assert one["version"] == 2 and one["checksum"] == v2["checksum"]
+    assert [h["version"] for h in one["history"]] == [1, 2]
+    assert [h["checksum"] for h in one["history"]] == [v1["checksum"], v2["checksum"]]
+    assert all(h["source"] == "upload" and h["images"] == 4 for h in one["history"])
+    K = truth["0001.jpg"].K.tolist()
+    assert _localize(http, fountain, "0001.jpg", map_id="versioned",
+                     K=K).json()["checksum"] == v2["checksum"]
+    back = http.post("/v1/maps/versioned/rollback")
+    assert back.status_code == 200, back.text
+    assert back.json()["version"] == 1 and back.json()["checksum"] == v1["checksum"]
+    assert [h["version"] for h in back.json()["history"]] == [1]
+    body = _localize(http, fountain, "0001.jpg", map_id="versioned", K=K).json()
+    assert body["localized"] and body["checksum"] == v1["checksum"]
+    again = http.post("/v1/maps/versioned/rollback")
+    assert again.status_code == 409 and again.json()["error"]["code"] == "conflict"
+    assert "no earlier version" in again.json()["error"]["message"]
+    assert http.post("/v1/maps/nowhere/rollback").status_code == 404
+    # two uploads at once: both are versions (3 and 4, in some order), none lost; then the
+    # limit (map_versions, 3 by default) drops the oldest
+    with ThreadPoolExecutor(2) as pool:
+        done = list(pool.map(lambda a: _upload(http, a, "versioned"), [archive, variant]))
+    assert sorted(r.json()["version"] for r in done) == [3, 4]
+    history = http.get("/v1/maps/versioned").json()["history"]
+    assert [h["version"] for h in history] == [1, 3, 4]
+    _upload(http, archive, "versioned")
+    history = http.get("/v1/maps/versioned").json()["history"]
+    assert [h["version"] for h in history] == [3, 4, 5]
+    assert http.get("/v1/info").json()["limits"]["map_versions"] == 3
+    with Client(server.url) as c:  # the SDK's face of it
+        info = c.rollback_map("versioned")
+        assert info.version == 4 and [h["version"] for h in info.history] == [3, 4]
+        assert c.get_map("versioned").version == 4
+    assert http.request("DELETE", "/v1/maps/versioned").status_code == 200
+    assert http.get("/v1/maps/versioned").status_code == 404
+
+
 # ----------------------------------------------------------------------------- the SDK
 
 def test_sdk_pack_is_a2pm_pack(built, archive, tmp_path):
@@ -358,7 +404,7 @@ def test_sdk_async(server, uploaded, archive, fountain, truth):
 # ----------------------------------------------------------------------------- Ray
 
 def test_ray_engine_serves_the_same_maps_dir(request, tmp_path_factory, maps_dir, uploaded,
-                                             fountain, truth, archive):
+                                             fountain, truth, archive, variant):
     """The Ray replicas read the maps dir the embedded service wrote (shared storage)."""
     app = start_engine("ray", request, tmp_path_factory, workers=1, env=_env(maps_dir))
     try:
@@ -370,8 +416,15 @@ def test_ray_engine_serves_the_same_maps_dir(request, tmp_path_factory, maps_dir
             assert _localize(http, fountain, "0003.jpg", map_id="nowhere").status_code == 404
             r = _upload(http, archive, "ray-map")
             assert r.status_code == 200, r.text
+            # a version swap seen by the replicas: the rolled-back version answers
+            assert _upload(http, variant, "ray-map").json()["version"] == 2
+            back = http.post("/v1/maps/ray-map/rollback").json()
+            assert back["version"] == 1 and back["checksum"] == r.json()["checksum"]
+            q = _localize(http, fountain, "0003.jpg", map_id="ray-map",
+                          K=truth["0003.jpg"].K.tolist())
+            assert q.status_code == 200 and q.json()["checksum"] == r.json()["checksum"]
             assert http.request("DELETE", "/v1/maps/ray-map").status_code == 200
-            assert 'a2pm_localizations_total{result="localized"} 1.0' in \
+            assert 'a2pm_localizations_total{result="localized"} 2.0' in \
                 http.get("/metrics").text
     finally:
         app.stop()
