@@ -7,7 +7,7 @@ stops (its start is in the time, as a user pays it; ``--address`` joins a runnin
 instead).  Prints each run's seconds (per-image step, pairs, total) and the ratios: Ray at 1
 worker over embedded, and the throughput of 2 workers over 1.
 
-    .venv/bin/python scripts/ray_engine_speed.py [--images DIR] [--sequential N] [--address ADDR]
+    .venv/bin/python scripts/ray_engine_speed.py [--images DIR] [--sequential N|0] [--address ADDR]
 """
 
 from __future__ import annotations
@@ -23,7 +23,7 @@ REPO = Path(__file__).resolve().parents[1]
 FOUNTAIN = REPO.parent / "shared" / "data" / "sfm" / "fountain-P11"
 
 
-def run(images: Path, out: Path, sequential: int, **engine) -> dict:
+def run(images: Path, out: Path, sequential: int | None, **engine) -> dict:
     from a2pm.cache import Cache
     from a2pm.pipeline import Pipeline
     from a2pm.sfm.run import match_pairs
@@ -36,8 +36,9 @@ def run(images: Path, out: Path, sequential: int, **engine) -> dict:
         import os
         os.environ["A2PM_CACHE_DIR"] = str(cache_dir)
     t0 = time.perf_counter()
+    pairs = {"sequential": sequential} if sequential else {"exhaustive": True}
     done = match_pairs(None, images, out, cameras=images.parent / "cameras.jsonl",
-                       sequential=sequential, progress=False, **kw)
+                       progress=False, **pairs, **kw)
     return {"seconds": time.perf_counter() - t0, "pairs": done["n_pairs"],
             "timings": done["timings"], "workers": done["workers"]}
 
@@ -45,7 +46,7 @@ def run(images: Path, out: Path, sequential: int, **engine) -> dict:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--images", type=Path, default=FOUNTAIN / "images")
-    ap.add_argument("--sequential", type=int, default=3)
+    ap.add_argument("--sequential", type=int, default=3, help="0: every pair")
     ap.add_argument("--address", default=None)
     args = ap.parse_args()
     rows = {}
