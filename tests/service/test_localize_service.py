@@ -428,3 +428,29 @@ def test_ray_engine_serves_the_same_maps_dir(request, tmp_path_factory, maps_dir
                 http.get("/metrics").text
     finally:
         app.stop()
+
+
+def test_a_map_put_by_hand_becomes_a_version_and_rollback_returns_to_it(built, variant,
+                                                                        tmp_path):
+    """A map folder placed in the maps dir by hand (a2pm map unpack) is kept as version 1 when
+    an upload replaces it (moved into the store, the entry made a link), so rollback serves
+    it again; a restart keeps every version the history lists."""
+    from service.maps import MapRegistry
+    root = tmp_path / "maps"
+    root.mkdir()
+    shutil.copytree(built, root / "byhand")
+    registry = MapRegistry(root, MAX_MAP_BYTES, grace_s=0.1)
+    registry.start()
+    first = registry.get("byhand", history=True)
+    assert first["version"] == 1 and first["history"] == []
+    summary, replaced = registry.add(variant, "byhand")
+    assert replaced and summary["version"] == 2
+    assert (root / "byhand").is_symlink()
+    history = registry.get("byhand", history=True)["history"]
+    assert [(h["version"], h["source"]) for h in history] == [(1, "folder"), (2, "upload")]
+    again = MapRegistry(root, MAX_MAP_BYTES, grace_s=0.1)
+    again.start()  # a restart removes no kept version
+    back = again.rollback("byhand")
+    assert back["version"] == 1 and back["checksum"] == first["checksum"]
+    assert Map.load(again.get("byhand")["path"]).manifest["images"] == \
+        Map.load(built).manifest["images"]
