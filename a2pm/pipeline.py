@@ -316,6 +316,15 @@ class Pipeline:
             return conf
         return {**(conf or {}), "preset": preset}
 
+    def segmenter_conf_for(self, matcher: str, matcher_conf: Mapping[str, Any] | None = None,
+                           segmenter_conf: Mapping[str, Any] | None = None,
+                           segmenter: str | None = None) -> Mapping[str, Any] | None:
+        """The segmenter settings a match with ``matcher`` segments with (its CPU preset
+        when ``segmenter_conf`` names none): what a caller that records or pre-caches the
+        segmentation must use."""
+        return self._segmenter_conf(self._part("matcher", matcher, matcher_conf), segmenter,
+                                    segmenter_conf)
+
     def _per_image(self, image: np.ndarray, am, pm, size: int, segmenter, segmenter_conf,
                    fusion: AreaFusion | None = None):
         """One image's cached products for a match (its graph, the area matcher's maps, the

@@ -90,8 +90,8 @@ def evaluate_set(evalset: EvalSet, matcher: PointMatcher, size: int = 640, area:
     if area != "none":
         # the settings the pipeline segments with for this matcher (its CPU preset), named
         # here so that the untimed prepare below caches the segmentation the match uses
-        segmenter_conf = pipeline._segmenter_conf(
-            pipeline._part("matcher", matcher.name, dict(matcher.conf)), None, segmenter_conf)
+        segmenter_conf = pipeline.segmenter_conf_for(matcher.name, dict(matcher.conf),
+                                                     segmenter_conf)
         segmenter = get_segmenter(pipeline.conf["segmenter"], segmenter_conf, pipeline.device)
 
     def run(image0, image1, pair):
