@@ -63,11 +63,28 @@ def _fsync_tree(path: Path) -> None:
         _fsync_file(path)
 
 
+def _exchange(a: Path, b: Path) -> bool:
+    """Swap two paths in one step (Linux ``renameat2(RENAME_EXCHANGE)``): a folder replaced
+    by another is never missing.  False where the call does not exist or is refused (then
+    the caller replaces in two steps)."""
+    import ctypes
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        renameat2 = libc.renameat2
+    except (OSError, AttributeError):
+        return False
+    at_fdcwd, rename_exchange = -100, 2
+    renameat2.argtypes = [ctypes.c_int, ctypes.c_char_p, ctypes.c_int, ctypes.c_char_p,
+                          ctypes.c_uint]
+    return renameat2(at_fdcwd, os.fsencode(a), at_fdcwd, os.fsencode(b), rename_exchange) == 0
+
+
 @contextlib.contextmanager
 def atomic_path(target: str | os.PathLike, suffix: str = "", sync: bool = True) -> Iterator[Path]:
     """A temporary path beside ``target`` (not yet created: some writers refuse an existing
     file); when the block ends without error it is flushed and renamed onto ``target``
-    (a folder written there replaces the old folder), else removed.  ``sync=False``
+    (a folder written there replaces the old folder: swapped in one step where Linux allows,
+    so the target is never missing), else removed.  ``sync=False``
     skips the flushes (for caches and scratch files whose loss costs only a recompute)."""
     target = Path(target)
     target.parent.mkdir(parents=True, exist_ok=True)
@@ -81,8 +98,12 @@ def atomic_path(target: str | os.PathLike, suffix: str = "", sync: bool = True) 
         if sync:
             _fsync_tree(tmp)
         if target.is_dir() and not target.is_symlink():
-            shutil.rmtree(target)
-        os.replace(tmp, target)
+            if not _exchange(tmp, target):  # no atomic swap here: the old folder goes first
+                shutil.rmtree(target)
+                os.replace(tmp, target)
+            # else the old folder is now at tmp, removed below
+        else:
+            os.replace(tmp, target)
         if sync:
             _fsync_dir(target.parent)
     finally:

@@ -194,28 +194,17 @@ class PairStore:
         """The folder's writer lock (``OUT_DIR/.lock``, ``flock``: the kernel frees it when
         its holder dies, however it dies).  A second run on the same folder is refused at
         once; a run that takes it removes the temporary files a killed run left."""
-        import fcntl
-        path = self.dir.parent / ".lock"
-        path.parent.mkdir(parents=True, exist_ok=True)
-        with open(path, "a+") as f:
+        from ..locks import Busy, exclusive
+        with contextlib.ExitStack() as stack:
             try:
-                fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            except BlockingIOError:
-                f.seek(0)
-                holder = f.read().strip() or "another process"
+                stack.enter_context(exclusive(self.dir.parent / ".lock"))
+            except Busy as busy:
                 raise ConfigError(f"{self.dir.parent} is being written by another a2pm run "
-                                  f"(pid {holder}); wait for it or choose another --out",
-                                  field="out") from None
-            f.seek(0)
-            f.truncate()
-            f.write(str(os.getpid()))
-            f.flush()
+                                  f"(pid {busy.holder or 'unknown'}); wait for it or choose "
+                                  "another --out", field="out") from None
             for stale in self.dir.glob(TMP_PREFIX + "*") if self.dir.is_dir() else ():
                 stale.unlink(missing_ok=True)
-            try:
-                yield
-            finally:
-                fcntl.flock(f, fcntl.LOCK_UN)
+            yield
 
 
 def check_settings(out_dir: Path, settings: dict, overwrite: bool) -> None:

@@ -14,7 +14,6 @@ translation: its E's translation is arbitrary.
 from __future__ import annotations
 
 import os
-from pathlib import Path
 from typing import Mapping, Sequence
 
 import numpy as np
