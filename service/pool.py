@@ -8,7 +8,13 @@ called by :class:`service.limits.Admission` before a request's body is read).  A
 deadline covers its wait for a worker and the work itself (504 past it; a worker
 still busy with an abandoned job finishes it and comes back to the pool).  A
 worker that dies (a crash, ``kill -9``) fails only the job it was running (502)
-and is replaced by a fresh process; jobs waiting in the queue go to the others.
+and is replaced by a fresh process; jobs waiting in the queue go to the others.  The
+death is seen at once: the thread waiting for an answer waits on the pipe and on the
+process's sentinel together (:func:`multiprocessing.connection.wait`), so a killed worker
+wakes it the moment the process is gone, even where something else still holds the other
+end of the pipe open; nothing of the dead worker holds back the others (its place in the
+pool is not given back until its replacement is ready, and a cache lease it held is taken
+over at once by the next process that wants it: :meth:`a2pm.cache.Cache.get_or_compute`).
 """
 
 from __future__ import annotations
@@ -19,6 +25,7 @@ import multiprocessing as mp
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
+from multiprocessing.connection import wait as wait_any
 
 from .engine import Engine
 from .errors import DeadlineExceeded, Internal, WorkerDied, from_library
@@ -28,9 +35,6 @@ from .worker import worker_main
 __all__ = ["WorkerPool"]
 
 log = logging.getLogger(__name__)
-
-_POLL_S = 0.1  # how often a waiting call checks that its worker is still alive
-
 
 class _Worker:
     """One worker process and the parent's end of its pipe."""
@@ -56,23 +60,19 @@ class _Worker:
         return self.proc.is_alive()
 
     def _receive(self, timeout: float | None = None):
-        end = None if timeout is None else time.monotonic() + timeout
-        while True:
-            try:
-                if self.conn.poll(_POLL_S):
-                    return self.conn.recv()
-            except (EOFError, OSError):
-                raise WorkerDied(f"worker {self.index} (pid {self.pid}) died") from None
-            if not self.proc.is_alive():
-                try:  # it may have answered just before it went
-                    if self.conn.poll(0):
-                        return self.conn.recv()
-                except (EOFError, OSError):
-                    pass
-                raise WorkerDied(f"worker {self.index} (pid {self.pid}) died "
-                                 f"(exit code {self.proc.exitcode})")
-            if end is not None and time.monotonic() > end:
-                raise TimeoutError(f"worker {self.index} did not answer in {timeout:.0f} s")
+        """The worker's next message; WorkerDied the moment its process ends without one
+        (the pipe and the process sentinel are waited on together, no polling)."""
+        woke = wait_any([self.conn, self.proc.sentinel], timeout)
+        if not woke:
+            raise TimeoutError(f"worker {self.index} did not answer in {timeout:.0f} s")
+        try:
+            if self.conn in woke or self.conn.poll(0):  # it may have answered just before it went
+                return self.conn.recv()
+        except (EOFError, OSError):
+            pass
+        self.proc.join(1.0)  # the sentinel fired: reap it, for its exit code
+        raise WorkerDied(f"worker {self.index} (pid {self.pid}) died "
+                         f"(exit code {self.proc.exitcode})")
 
     def wait_ready(self, timeout: float) -> dict:
         kind, info = self._receive(timeout)

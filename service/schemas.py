@@ -211,8 +211,8 @@ class JobOut(BaseModel):
     seconds: float = Field(description="seconds it ran")
     cpu: float | None = Field(None, description="CPU seconds of its worker process meanwhile "
                                                 "(on a loaded machine: what it would take alone)")
-    started: float | None = Field(None, description="wall clock (Unix s) it started (prepare)")
-    ended: float | None = Field(None, description="wall clock (Unix s) it ended (prepare)")
+    started: float | None = Field(None, description="wall clock (Unix s) it started in its worker")
+    ended: float | None = Field(None, description="wall clock (Unix s) it ended in its worker")
     stages: dict[str, float] = Field(description="seconds per stage in the job")
     cache_hits: dict[str, bool] = Field(description="which products it found cached")
     threads: int | None = Field(None, description="torch threads it ran on when more than its "

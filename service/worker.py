@@ -170,8 +170,11 @@ TIER_COUNTERS = ("memory_hits", "redis_hits", "redis_misses", "redis_errors", "d
 
 
 def run_job(pipeline, op: str, payload) -> tuple[str, dict]:
-    """One job: ``("ok", result)`` or ``("error", error dict with its status)``; never raises."""
+    """One job: ``("ok", result)`` or ``("error", error dict with its status)``; never raises.
+    A result has ``started`` and ``ended``: the wall-clock instants (Unix s) of the job in
+    this process (a prepare job's are its own stage's)."""
     from a2pm.errors import A2PMError
+    started = time.time()
     counters = getattr(pipeline.cache, "counters", dict)
     before = counters()
     cpu0 = time.process_time()
@@ -195,6 +198,8 @@ def run_job(pipeline, op: str, payload) -> tuple[str, dict]:
     out["cache_tiers"] = {k: after.get(k, 0) - before.get(k, 0) for k in TIER_COUNTERS}
     out["pid"] = os.getpid()
     out["cpu_seconds"] = time.process_time() - cpu0  # this process's CPU (all its threads)
+    out.setdefault("started", started)
+    out.setdefault("ended", time.time())
     return ("ok", out)
 
 

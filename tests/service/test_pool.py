@@ -6,15 +6,17 @@ from __future__ import annotations
 import json
 import os
 import signal
+import sqlite3
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
 
 import cv2
 import httpx
 import pytest
 
-from service_helpers import CHEAP, engines_fixture, png, texture
+from service_helpers import CHEAP, all_ready, engines_fixture, png, texture
 
 SLOW = json.dumps({"size": 960, "max_keypoints": 8000})  # sift at 960 px: a few tenths of a second
 
@@ -117,6 +119,74 @@ def test_killed_worker_fails_only_its_request_and_is_replaced(server, files, big
         assert httpx.post(server.url + "/v1/match", files=files, timeout=60).status_code == 200
     metrics = httpx.get(server.url + "/metrics", timeout=30).text
     assert "a2pm_worker_restarts_total 1.0" in metrics
+
+
+def leases(cache_dir: Path) -> dict[str, tuple[int, float]]:
+    """The cache's leases: key -> (holder's pid, expiry as a Unix instant), read from the disk
+    store's index without opening it as a cache (which would rewrite its settings); a
+    token is ``machine:pid:uuid``."""
+    db = cache_dir / "cache.db"
+    if not db.is_file():
+        return {}
+    with sqlite3.connect(f"file:{db}?mode=ro", uri=True, timeout=1) as c:
+        rows = c.execute("SELECT key, value, expire_time FROM Cache "
+                         "WHERE key LIKE 'lease:%'").fetchall()
+    return {k: (int(v.rsplit(":", 2)[-2]), expire) for k, v, expire in rows
+            if isinstance(v, str) and v.count(":") >= 2}
+
+
+def test_a_worker_killed_holding_a_lease_the_next_request_starts_on_the_other_at_once(server):
+    """Issue 39's target: a worker SIGKILLed mid-match while it holds a compute lease; its
+    request answers 502, and a request for the same images sent right after the kill starts on
+    the other worker within 1 s (the job's ``started``, taken in the worker) and takes the
+    dead worker's lease over at once, long before that lease would have expired."""
+    pool_only(server)
+    all_ready(server.url, 2)
+    end = time.monotonic() + 60
+    while any(w["busy"] for w in workers(server)) and time.monotonic() < end:
+        time.sleep(0.05)
+    pids = {w["pid"] for w in workers(server)}
+    cache_dir = Path(server.env["A2PM_CACHE_DIR"])
+    pair = new_big_files(104)  # never seen: the victim computes its features under leases
+    results = {}
+
+    def post(name):
+        results[name] = httpx.post(server.url + "/v1/match", files=pair,
+                                   data={"options": SLOW}, timeout=120)
+        results[name + "_at"] = time.time()
+    victim = threading.Thread(target=post, args=("victim",))
+    victim.start()
+    held, end = [], time.monotonic() + 30
+    while not held and time.monotonic() < end:
+        held = [(k, pid, expires) for k, (pid, expires) in leases(cache_dir).items() if pid in pids]
+        time.sleep(0.005)
+    assert held, "the victim's worker never took a cache lease"
+    key, dead, expires = held[0]
+    killed_at = time.time()
+    os.kill(dead, signal.SIGKILL)
+    after = threading.Thread(target=post, args=("after",))
+    after.start()
+    taken_at = None
+    while after.is_alive() and taken_at is None:
+        holder = leases(cache_dir).get(key)
+        if holder and holder[0] != dead:
+            taken_at = time.time()
+        time.sleep(0.005)
+    victim.join(120)
+    after.join(120)
+    assert results["victim"].status_code == 502, results["victim"].text
+    assert results["victim"].json()["error"]["code"] == "worker_died"
+    assert results["after"].status_code == 200, results["after"].text
+    job = results["after"].json()["jobs"][-1]
+    assert job["worker_pid"] in pids - {dead}
+    print(f"kill -> the victim's 502 {(results['victim_at'] - killed_at) * 1e3:.0f} ms, "
+          f"-> next job start {(job['started'] - killed_at) * 1e3:.0f} ms, -> the dead "
+          f"worker's lease taken {((taken_at or 0) - killed_at) * 1e3:.0f} ms (it would have "
+          f"expired at {(expires - killed_at) * 1e3:.0f} ms), -> the job's end "
+          f"{(job['ended'] - killed_at) * 1e3:.0f} ms")
+    assert job["started"] - killed_at < 1.0
+    assert taken_at is not None and taken_at < expires
+    assert dead not in {pid for pid, _ in leases(cache_dir).values()}
 
 
 def test_shutdown_drains_in_flight_requests(server):
