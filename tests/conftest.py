@@ -35,6 +35,19 @@ def data_dir() -> Path:
 
 
 @pytest.fixture(scope="session")
+def fountain(data_dir) -> Path:
+    """fountain-P11 (11 views, cameras.jsonl with K and the true poses)."""
+    return data_dir / "sfm" / "fountain-P11"
+
+
+@pytest.fixture(scope="session")
+def truth(fountain) -> dict:
+    """fountain-P11's true cameras by image name."""
+    from a2pm.sfm._io import read_camera_lines
+    return {p.name: cam for p, cam in read_camera_lines(fountain / "cameras.jsonl").items()}
+
+
+@pytest.fixture(scope="session")
 def kitti_rows() -> list[dict]:
     return manifest_rows("kitti00")
 

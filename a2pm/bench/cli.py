@@ -12,6 +12,8 @@ import json
 import sys
 from pathlib import Path
 
+from ..errors import InputError
+
 __all__ = ["register"]
 
 
@@ -203,6 +205,17 @@ def _bench_pairs(args) -> int:
 def _bench_localize(args) -> int:
     from ..localize.cli import loc_conf, pipeline, write_json
     from .localize import bench_localize
+    if args.extend:
+        if args.map or args.queries:
+            raise InputError("--extend builds its own maps and queries: give no --map or "
+                             "--queries with it", field="extend")
+        from .extend import bench_extend
+        write_json(args.json, bench_extend(args.extend, work=args.work, device=args.device,
+                                           conf={"localize": loc_conf(args)},
+                                           progress=not args.no_progress))
+        return 0
+    if not args.map or not args.queries:
+        raise InputError("--map and --queries are required (or --extend SET)", field="map")
     sweep = None
     if args.sweep_json:
         floats = lambda text: [float(v) for v in text.split(",") if v]  # noqa: E731
@@ -234,7 +247,13 @@ def _bench_alignment(args) -> int:
 def _register_localize(bench) -> None:
     from ..localize.cli import localize_flags
     p = bench.add_parser("localize", help="localization accuracy against ground truth")
-    localize_flags(p)
+    localize_flags(p, required=False)
+    p.add_argument("--extend", action="append", metavar="SET",
+                   help="instead of --map and --queries: a set folder (images/, cameras.jsonl; "
+                        "repeatable): a map of its first third extended with its second "
+                        "against one built from both, localizing its last third "
+                        "(a2pm.bench.extend)")
+    p.add_argument("--work", metavar="DIR", help="with --extend: keep the maps here")
     p.add_argument("--arbitrary-scale", action="store_true",
                    help="the truth's unit is arbitrary: positions as a share of the largest "
                         "distance between two database cameras")

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import shutil
 import sys
 from pathlib import Path
 
@@ -79,6 +80,28 @@ def _info(args) -> int:
     out = info(args.map)
     print(json.dumps(out if args.full else _short(out), indent=1))
     return 0
+
+
+def _extend(args) -> int:
+    """``a2pm map extend``: the map replaced by its grown version (or written to --out),
+    under a lock beside it (a second extension of the same map is refused at once)."""
+    from ..locks import Busy, exclusive
+    from .extend import extend, read_new_images
+    target = Path(args.map)
+    images = read_new_images(args.images, args.cameras)
+    lock = target.parent / f".{target.name}.a2pm-lock"
+    try:
+        with exclusive(lock):
+            for stale in target.parent.glob(f".tmp-{target.name}.*"):  # a killed extension's
+                shutil.rmtree(stale, ignore_errors=True) if stale.is_dir() else stale.unlink()
+            out = extend(target, images, Path(args.out) if args.out else target,
+                         conf={"localize": loc_conf(args)}, pipeline=pipeline(args),
+                         progress=not args.no_progress)
+    except Busy as busy:
+        raise InputError(f"{target} is being extended by another a2pm map extend (pid "
+                         f"{busy.holder or 'unknown'}); wait for it", field="map") from None
+    print(json.dumps(out, indent=1))
+    return 0 if out["added"] or not images else 1
 
 
 def _pack(args) -> int:
@@ -179,10 +202,10 @@ def _matching_flags(p, what: str) -> None:
                    help="the point matcher's keypoints per image")
 
 
-def localize_flags(p) -> None:
+def localize_flags(p, required: bool = True) -> None:
     from .localize import default_conf as d
-    p.add_argument("--map", required=True, help="the map folder")
-    p.add_argument("--queries", required=True, metavar="DIR|list.txt",
+    p.add_argument("--map", required=required, help="the map folder")
+    p.add_argument("--queries", required=required, metavar="DIR|list.txt",
                    help="a folder of query images, or a list file (one path a line, relative "
                         "to the list, optionally with a COLMAP camera: PINHOLE W H fx fy cx cy)")
     p.add_argument("--cameras", action="append", metavar="cameras.jsonl",
@@ -254,6 +277,26 @@ def register(commands, bench) -> None:
     p.add_argument("--verify", action="store_true", help="check every file's sha256 first")
     p.add_argument("--full", action="store_true", help="list every model's images too")
     p.set_defaults(func=_info)
+
+    p = maps.add_parser("extend", help="add images to a map: each localized, registered, its "
+                                       "new points triangulated and refined (the map's frame "
+                                       "stays)")
+    p.add_argument("map")
+    p.add_argument("--images", required=True, metavar="DIR", help="the new images")
+    p.add_argument("--cameras", action="append", metavar="cameras.jsonl",
+                   help="their intrinsics (repeatable); else EXIF, else estimated")
+    p.add_argument("--out", metavar="MAP",
+                   help="write the grown map here (default: replace MAP, atomically)")
+    from .localize import default_conf as d
+    p.add_argument("--k", type=int, help=f"database images each new image is matched with "
+                                         f"(default {d['k']})")
+    p.add_argument("--min-inliers", type=int, help=f"default {d['min_inliers']}")
+    for flag in ("area", "matcher", "size", "max_keypoints", "radius", "max_error",
+                 "covisibility"):
+        p.set_defaults(**{flag: None})
+    p.add_argument("--device", default="auto")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=_extend)
 
     p = maps.add_parser("pack", help="the map as a tar.gz the service accepts")
     p.add_argument("map")

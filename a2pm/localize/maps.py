@@ -493,7 +493,8 @@ def info(path: str | os.PathLike) -> dict:
     ``n_images``, ``n_models``, ``models`` (id, n_images, n_points3d, mean reprojection
     error, mean track length, images), ``unregistered``, ``settings``, ``retrieval``
     (n_clusters, dim, matcher, size), ``features`` (what the stored features are, or
-    None) and ``bytes`` (all files)."""
+    None), ``modified`` and ``history`` (each ``a2pm map extend``: time, images added,
+    points added, reprojection error before and after) and ``bytes`` (all files)."""
     path = Path(path)
     m = _read_manifest(path)
     s = m["settings"]
@@ -502,7 +503,8 @@ def info(path: str | os.PathLike) -> dict:
             "models": m["models"], "unregistered": m.get("unregistered", []), "settings": s,
             "retrieval": {**{k: s.get("retrieval", {}).get(k) for k in ("n_clusters", "dim")},
                           "matcher": s.get("matcher"), "size": s.get("size")},
-            "features": m.get("features"),
+            "features": m.get("features"), "modified": m.get("modified"),
+            "history": m.get("extensions", []),
             "bytes": int(sum(f.get("bytes", 0) for f in m["files"].values()))}
 
 
@@ -527,6 +529,8 @@ class Map:
         self._landmarks: dict[tuple[str, int], tuple] = {}
         self._points: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self._covisibility: dict | None = None
+        self._trees: dict[str, object] = {}
+        self._added: dict[str, np.ndarray] = {}  # images grown into this Map, not yet written
         self._lock = threading.RLock()  # the caches below are shared by a service's threads
         self.warmed: set = set()  # what a2pm.localize has put into which cache already
         self._registered_in: dict[str, list[int]] = {n: [] for n in self.names}
@@ -578,6 +582,8 @@ class Map:
         """A database image, decoded (the last ``keep`` are kept)."""
         from ..image_io import read_image
         with self._lock:
+            if name in self._added:
+                return self._added[name]
             if name in self._images:
                 self._images.move_to_end(name)
                 return self._images[name]
@@ -619,6 +625,44 @@ class Map:
                      xyz_all[where])
             self._landmarks[key] = entry
             return entry
+
+    def keypoint_tree(self, name: str):
+        """A KD-tree (scipy) over all of database image ``name``'s keypoints."""
+        with self._lock:
+            if name not in self._trees:
+                from scipy.spatial import cKDTree
+                self._trees[name] = cKDTree(self.keypoints[name].astype(np.float64))
+            return self._trees[name]
+
+    def grow(self, name: str, model: int, image: np.ndarray, descriptor: np.ndarray) -> None:
+        """Take in an image just registered in reconstruction ``model`` (by
+        :mod:`a2pm.localize.extend`, which changed ``models[model]`` in place): its keypoints
+        and 3D points, the database keypoints that gained 3D points, its retrieval
+        ``descriptor``; the decoded ``image`` is kept (the folder does not hold it yet)."""
+        from .retrieval import RetrievalIndex
+        rec = self.models[model]
+        with self._lock:
+            for im in _registered(rec):
+                p3d = np.array([p.point3D_id if p.has_point3D() else -1 for p in im.points2D],
+                               np.int64)
+                if im.name not in self.keypoints:
+                    pts = np.array([p.xy for p in im.points2D], np.float64).reshape(-1, 2)
+                    self.keypoints[im.name] = (pts - COLMAP_OFFSET).astype(np.float32)
+                    self.point3D_ids[im.name] = np.full((len(self.models), len(pts)), -1,
+                                                        np.int64)
+                    self._registered_in[im.name] = [model]
+                self.point3D_ids[im.name][model] = p3d
+            self.names = sorted(self.keypoints)
+            idx = self.index
+            self.index = RetrievalIndex(
+                list(idx.names) + [name],
+                np.vstack([idx.descriptors, np.asarray(descriptor, np.float32)[None]]),
+                idx.codebook, idx.features, idx.conf, idx.projection)
+            self._added[name] = image
+            self._landmarks = {k: v for k, v in self._landmarks.items() if k[1] != model}
+            self._points.pop(model, None)
+            self._trees.pop(name, None)
+            self._covisibility = None
 
     def covisibility(self) -> dict[str, dict[str, int]]:
         """Per database image, the others it shares 3D points with, and how many."""

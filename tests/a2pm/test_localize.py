@@ -28,7 +28,6 @@ from a2pm.localize.localize import RESULT_KEYS
 from a2pm.localize.files import ResultsWriter, read_queries, read_results
 from a2pm.localize.retrieval import RetrievalIndex, vlad, widen
 from a2pm.pipeline import Pipeline
-from a2pm.sfm._io import read_camera_lines
 from a2pm.sfm.reconstruction import umeyama
 
 pytestmark = pytest.mark.slow
@@ -43,11 +42,6 @@ NAMES = [f"{i:04d}.jpg" for i in range(7)]  # the map: 0000 0002 0004 0006; quer
 # 0.056 deg)
 POSITION_BOUND_M = 0.0044
 ROTATION_BOUND_DEG = 0.08
-
-
-@pytest.fixture(scope="session")
-def fountain(data_dir) -> Path:
-    return data_dir / "sfm" / "fountain-P11"
 
 
 @pytest.fixture(scope="session")
@@ -74,11 +68,6 @@ def built(images, fountain, pipeline, tmp_path_factory) -> Path:
 @pytest.fixture(scope="session")
 def the_map(built) -> Map:
     return Map.load(built)
-
-
-@pytest.fixture(scope="session")
-def truth(fountain) -> dict:
-    return {p.name: cam for p, cam in read_camera_lines(fountain / "cameras.jsonl").items()}
 
 
 @pytest.fixture(scope="session")

@@ -35,11 +35,6 @@ CONF = {"area": "none", "matcher": "xfeat_lighterglue", "size": 512,
 
 
 @pytest.fixture(scope="module")
-def fountain(data_dir) -> Path:
-    return data_dir / "sfm" / "fountain-P11"
-
-
-@pytest.fixture(scope="module")
 def pipeline(tmp_path_factory):
     """One pipeline (models loaded once) on one cache: each image's features extracted once."""
     return Pipeline(device="cpu", cache=Cache(tmp_path_factory.mktemp("cache")))
