@@ -21,11 +21,14 @@ class ServiceError(Exception):
     status = 500
     reason: str | None = None
 
-    def __init__(self, message: str, field: str | None = None, headers: dict | None = None):
+    def __init__(self, message: str, field: str | None = None, headers: dict | None = None,
+                 reason: str | None = None):
         super().__init__(message)
         self.message = message
         self.field = field
         self.headers = headers or {}
+        if reason is not None:
+            self.reason = reason
 
 
 class InvalidInput(ServiceError):

@@ -16,7 +16,7 @@ import time
 import weakref
 from collections import OrderedDict
 
-__all__ = ["run_localize", "localize_conf"]
+__all__ = ["run_localize", "run_extend", "localize_conf"]
 
 #: per pipeline (one per process): map id -> _Loaded
 _LOADED: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
@@ -93,3 +93,25 @@ def run_localize(pipeline, payload: dict, limit: int = 4) -> dict:
     result["warm"] = warm
     result["settings"] = {k: loc.conf[k] for k in CONF_KEYS}
     return result
+
+
+def run_extend(pipeline, payload: dict) -> dict:
+    """One map extension (``POST /v1/maps/{id}/images``): ``payload`` has ``path`` (the map's
+    version to grow), ``out`` (where the grown copy goes, beside the maps), ``images``
+    (``[name, encoded bytes, K or None]``) and ``options``.  A full disk answers 507 (the
+    map stays as it was: the copy is written under a temporary name and removed)."""
+    import errno
+
+    from a2pm.errors import ArchiveError
+    from a2pm.localize.extend import NewImage, extend
+    images = [NewImage(name, data, K) for name, data, K in payload["images"]]
+    conf = {"localize": localize_conf(payload.get("options") or {}, {})}
+    try:
+        out = extend(payload["path"], images, payload["out"], conf=conf, pipeline=pipeline)
+    except OSError as exc:
+        if exc.errno == errno.ENOSPC:
+            raise ArchiveError("the maps dir's disk is full: the extended map could not be "
+                               "written (the map stays as it was)", reason="no_space",
+                               field="images") from None
+        raise
+    return out

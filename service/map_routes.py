@@ -15,12 +15,12 @@ from fastapi import APIRouter, File, Form, Request, UploadFile
 from fastapi.responses import JSONResponse
 from starlette.concurrency import run_in_threadpool
 
-from .errors import InvalidInput
+from .errors import InvalidInput, InvalidOption
 from .images import decode_upload
 from .routes import (OPTIONS_SCHEMA_EXTRA, _admitted, _deadline, _finite, _image, _meta,
                      _parse_options, scoped)
-from .schemas import (ErrorResponse, LocalizeOptions, LocalizeResponse, MapOut, MapsResponse,
-                      MapUploadResponse)
+from .schemas import (ErrorResponse, ExtendOptions, LocalizeOptions, LocalizeResponse,
+                      MapExtendResponse, MapOut, MapsResponse, MapUploadResponse)
 
 __all__ = ["router", "LOCALIZE_OPTIONS_SCHEMA_EXTRA"]
 
@@ -37,12 +37,14 @@ def _errors(*codes) -> dict:
             403: "the key lacks the route's scope (x-a2pm-scope: admin for map changes)",
             404: "unknown map id (field map) or image id (field image_id)",
             409: "the map id is taken and replace is false (error.reason exists); rollback: "
-                 "no earlier version kept",
+                 "no earlier version kept; images: the map is being extended by another "
+                 "request (reason extending) or changed during the extension (reason "
+                 "changed)",
             413: "the archive (max_map_bytes) or the query image is too large, or the "
                  "archive unpacks past its limits (map_max_unpacked_bytes, map_max_ratio: "
                  "GET /v1/info)",
-            507: "the maps dir's disk would keep less than map_min_free_bytes (error.reason "
-                 "no_space); the map that had the id stays",
+            507: "the maps dir's disk would keep less than map_min_free_bytes, or is full "
+                 "(error.reason no_space); the map that had the id stays as it was",
             415: "the query is not an image the decoder reads",
             422: "unknown or malformed option (the field is named)",
             502: "the worker running the request died (it is replaced)",
@@ -76,9 +78,21 @@ async def upload_map(request: Request,
     tmp = registry.tmp_path("upload")
 
     def save():
-        with open(tmp, "wb") as f:
-            archive.file.seek(0)
-            shutil.copyfileobj(archive.file, f, 1 << 20)
+        import errno
+
+        from a2pm.errors import ArchiveError
+        archive.file.seek(0, 2)
+        registry.check_space(archive.file.tell(), field="archive")  # its copy, first
+        archive.file.seek(0)
+        try:
+            with open(tmp, "wb") as f:
+                shutil.copyfileobj(archive.file, f, 1 << 20)
+        except OSError as exc:
+            if exc.errno in (errno.ENOSPC, errno.EDQUOT):
+                raise ArchiveError("the maps dir's disk is full: the upload could not be "
+                                   "stored (the map that had the id stays)",
+                                   reason="no_space", field="archive") from None
+            raise
     try:
         await run_in_threadpool(save)
         summary, replaced = await run_in_threadpool(registry.add, tmp, map_id, replace)
@@ -112,6 +126,101 @@ async def rollback_map(request: Request, map_id: str):
     finishes on the version it started with), and drop the current one. 409 when no
     earlier version is kept (``map_versions``, GET /v1/info)."""
     return _public(await run_in_threadpool(request.app.state.maps.rollback, map_id))
+
+
+EXTEND_FORM = {"requestBody": {"required": True, "content": {"multipart/form-data": {"schema": {
+    "type": "object", "required": ["images"],
+    "properties": {
+        "images": {"type": "array", "items": {"type": "string", "format": "binary"},
+                   "description": "the new images (the field repeated; each file's name is "
+                                  "its name in the map): at most map_extend_max_images "
+                                  "(GET /v1/info), max_body_bytes together"},
+        "options": {"type": "string", "description": "a JSON object: "
+                    + ", ".join(ExtendOptions.model_fields) + " (schema ExtendOptions)",
+                    "contentMediaType": "application/json",
+                    "contentSchema": {"$ref": "#/components/schemas/ExtendOptions"}}}}}}}}
+
+
+@router.post("/v1/maps/{map_id}/images", response_model=MapExtendResponse,
+             responses=_errors(400, 401, 403, 404, 409, 413, 415, 422, 502, 503, 504, 507),
+             **scoped("admin", EXTEND_FORM),
+             summary="Add images to a map (a new version)")
+async def extend_map(request: Request, map_id: str):
+    """Each image is localized in the map, then registered: its keypoints, its observations
+    of the map's 3D points, new 3D points triangulated with its database images, a bundle
+    adjustment of its pose and points (the map's frame stays), the retrieval index grown.
+    The grown map becomes the map's next version atomically (queries in flight finish on the
+    version they started with).  An image that does not localize, a copy of a map image or a
+    taken name is not added and ``refused`` says why; a non-image fails the request (415)
+    before any work.  One extension of a map at a time: a second one at once gets 409
+    (reason ``extending``)."""
+    t0 = request.state.t0 = time.monotonic()
+    app = request.app
+    settings = app.state.settings
+    registry = app.state.maps
+    the_map = await run_in_threadpool(registry.get, map_id, "map")
+    limit = settings.map_extend_max_images
+    try:
+        form = await request.form(max_files=limit, max_fields=settings.max_form_fields,
+                                  max_part_size=settings.max_body_bytes)
+    except Exception as exc:  # noqa: BLE001 - starlette's MultiPartException and friends
+        raise InvalidInput(f"the request must be a multipart form with at most {limit} "
+                           f"images: {exc}", field="images") from None
+    files = [f for f in form.getlist("images") if hasattr(f, "read")]
+    unknown = sorted(set(form.keys()) - {"images", "options"})
+    if unknown:
+        raise InvalidInput(f"unknown form field(s) {', '.join(unknown)}; allowed: images, "
+                           "options", field=unknown[0])
+    if not files:
+        raise InvalidInput("send one or more images in the field 'images'", field="images")
+    opts = _parse_options(form.get("options"), settings, ExtendOptions)
+    images, names = [], set()
+    for i, f in enumerate(files):
+        field = f"images[{i}]"
+        name = (f.filename or "").strip()
+        try:
+            from a2pm.localize.maps import check_name
+            check_name(name, field=field)
+        except Exception:  # noqa: BLE001 - an unsafe or missing name
+            raise InvalidInput(f"{field}: the file name {name!r} cannot name a map image "
+                               "(a relative path without '..')", field=field) from None
+        if name in names:
+            raise InvalidInput(f"{field}: the name {name!r} is sent twice", field=field)
+        names.add(name)
+        data = await f.read()
+        if not data:
+            raise InvalidInput(f"{field}: the file {name!r} is empty", field=field)
+        async with app.state.decode_slots:  # a non-image: 415 before any work
+            await run_in_threadpool(decode_upload, data, field, settings.max_pixels)
+        K = (opts.K or {}).get(name)
+        images.append([name, data, K])
+    unmatched = sorted(set(opts.K or {}) - names)
+    if unmatched:
+        raise InvalidOption(f"options.K names {unmatched[0]!r}, which is not a file sent",
+                            field="options.K")
+    await run_in_threadpool(registry.check_space,
+                            the_map["bytes"] + sum(len(d) for _, d, _ in images))
+    out_dir = registry.tmp_path(f"extend-{map_id}")
+    payload = {"map": the_map["id"], "path": the_map["path"], "out": str(out_dir),
+               "images": images,
+               "options": opts.model_dump(exclude={"K"}, exclude_none=True)}
+    deadline = t0 + settings.map_extend_deadline_s
+    with registry.extending(map_id):
+        try:
+            out = await app.state.engine.run("extend", payload, deadline)
+        except BaseException:
+            registry.remove_later(out_dir)  # a worker may still be writing it
+            raise
+        if out["written"]:
+            summary = await run_in_threadpool(registry.commit, map_id, the_map["checksum"],
+                                              out_dir, "extend")
+        else:
+            summary = await run_in_threadpool(registry.get, map_id, "map", True)
+    body = {**_public(summary), "added": out["added"], "refused": out["refused"],
+            "points_added": out["points_added"],
+            "reprojection_error_px": out["reprojection_error_px"],
+            "extended": bool(out["written"]), "seconds": time.monotonic() - t0}
+    return JSONResponse(_finite(body))
 
 
 @router.delete("/v1/maps/{map_id}", response_model=MapOut, responses=_errors(401, 403, 404),

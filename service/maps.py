@@ -307,6 +307,69 @@ class MapRegistry:
         self._remove_later(store / dropped)
         return self.get(map_id, history=True)
 
+    # ------------------------------------------------------------------ extensions
+    def extending(self, map_id: str):
+        """The map's extension slot, held for a whole extension (``.store/ID.extend.lock``:
+        across the processes sharing the maps dir, freed by the kernel when its holder
+        dies); a second extension of the same map at once gets 409 (reason ``extending``)."""
+        import contextlib
+
+        from a2pm.locks import Busy, exclusive
+
+        @contextlib.contextmanager
+        def slot():
+            try:
+                with exclusive(self.root / STORE / f"{map_id}.extend.lock"):
+                    yield
+            except Busy:
+                raise Conflict(f"map {map_id!r} is being extended by another request; send "
+                               "these images when it is done (GET /v1/maps/{id} shows the new "
+                               "version)", field="map", reason="extending") from None
+        return slot()
+
+    def check_space(self, need: int, field: str = "images") -> None:
+        """507 (reason no_space) when writing ``need`` bytes would leave the maps dir's disk
+        with less than ``min_free_bytes``."""
+        from a2pm.errors import ArchiveError
+        free = shutil.disk_usage(self.root).free
+        if free - need < self.min_free_bytes:
+            raise ArchiveError(f"the maps dir's disk is too full: {free} bytes free, this "
+                               f"needs up to {need} and {self.min_free_bytes} must stay free "
+                               "(map_min_free_bytes)", reason="no_space", field=field)
+
+    def commit(self, map_id: str, base_checksum: str, folder: Path, source: str) -> dict:
+        """Make ``folder`` (a grown copy of the version ``base_checksum``) the map's new
+        version, atomically, unless the map changed meanwhile (409: nothing is lost, the
+        folder is removed) or was deleted (404)."""
+        link, store = self.root / map_id, self.root / STORE
+        version = None
+        try:
+            with self._lock, map_lock(store, map_id):
+                current = self._summary(map_id, Path(os.path.realpath(link))) \
+                    if link.is_dir() else None
+                if current is None:
+                    raise NotFound(f"map {map_id!r} was deleted while it was extended",
+                                   field="map")
+                if current["checksum"] != base_checksum:
+                    raise Conflict(f"map {map_id!r} changed while it was extended (an upload "
+                                   "or a rollback); nothing was added: send the images again",
+                                   field="map", reason="changed")
+                checksum = hashlib.sha256((folder / MANIFEST).read_bytes()).hexdigest()
+                version = store / f"{map_id}.{checksum[:16]}.{secrets.token_hex(3)}"
+                os.replace(folder, version)
+                history = History.load(store, map_id)
+                self._adopt(link, history)
+                self._point(link, version)
+                _, dropped = history.add(version.name, checksum, _image_names(version), source,
+                                         self.keep_versions)
+                history.save()
+        finally:
+            if folder.exists():
+                shutil.rmtree(folder, ignore_errors=True)
+        for old in dropped:
+            self._remove_later(store / old)
+        return self.get(map_id, history=True)
+
     def _detach(self, link: Path) -> Path | None:
         """What the entry ``link`` points at now, so it can be removed once replaced; a
         plain folder (put there by hand) is first moved aside (the only non-atomic step)."""
@@ -336,6 +399,10 @@ class MapRegistry:
         for folder in folders:
             self._remove_later(Path(folder))
         return summary
+
+    def remove_later(self, path: Path) -> None:
+        """Remove ``path`` after the grace time (a job may still be writing it)."""
+        self._remove_later(path)
 
     def _remove_later(self, path: Path) -> None:
         """Remove an old version once the requests that resolved it are done."""

@@ -73,9 +73,11 @@ def require(scope: str):
     return check
 
 
-def scoped(scope: str) -> dict:
-    """A route's keyword arguments for its scope: the check and the schema's x-a2pm-scope."""
-    return {"dependencies": [Depends(require(scope))], "openapi_extra": {"x-a2pm-scope": scope}}
+def scoped(scope: str, openapi_extra: dict | None = None) -> dict:
+    """A route's keyword arguments for its scope: the check and the schema's x-a2pm-scope
+    (beside the route's own ``openapi_extra``)."""
+    return {"dependencies": [Depends(require(scope))],
+            "openapi_extra": {**(openapi_extra or {}), "x-a2pm-scope": scope}}
 
 
 def _finite(x):
@@ -134,7 +136,7 @@ def _parse_options(text: str | None, settings, model=MatchOptions):
         msg = e["msg"].removeprefix("Value error, ")
         raise InvalidOption(f"options.{name}: {msg}", field=f"options.{name}") from None
     for name, limit in (("size", settings.max_size), ("max_keypoints", settings.max_keypoints)):
-        value = getattr(opts, name)
+        value = getattr(opts, name, None)
         if value is not None and value > limit:
             raise InvalidOption(f"options.{name}: {value} is more than this service's limit of "
                                 f"{limit} (max_{name.removeprefix('max_')} in GET /v1/info)",
@@ -322,6 +324,8 @@ def limits(s) -> dict:
             "capacity": s.workers + s.queue_size, "retry_after_s": s.retry_after_s,
             "image_store_bytes": s.image_store_bytes, "max_map_bytes": s.max_map_bytes,
             "loaded_maps": s.loaded_maps, "map_versions": s.map_versions,
+            "map_extend_max_images": s.map_extend_max_images,
+            "map_extend_deadline_s": s.map_extend_deadline_s,
             "map_max_unpacked_bytes": min(8 * 2 ** 30, 4 * s.max_map_bytes),
             "map_max_ratio": s.map_max_ratio, "map_ratio_free_bytes": 16 * 2 ** 20,
             "map_min_free_bytes": s.map_min_free_bytes}

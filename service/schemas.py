@@ -423,6 +423,66 @@ class MapOut(BaseModel):
                                              "last the current one")
 
 
+class ExtendOptions(BaseModel):
+    """The ``options`` form field of ``POST /v1/maps/{id}/images``: a JSON object, every key
+    optional (defaults: :data:`a2pm.localize.extend.default_conf` and the localization's)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    K: dict[str, list[list[float]]] | None = Field(
+        None, description="3x3 intrinsics per image, by its file name; an image without one: "
+                          "EXIF's focal length, else estimated with its pose")
+    k: int | None = Field(None, ge=1, le=100, description="database images each new image is "
+                                                          "matched with (default "
+                                                          f"{localize_defaults['k']})")
+    min_inliers: int | None = Field(None, ge=4, le=100000,
+                                    description="pose inliers an image needs to be added "
+                                                f"(default {localize_defaults['min_inliers']})")
+    max_error_px: float | None = Field(None, gt=0, le=100, description="its RANSAC threshold")
+
+    @field_validator("K")
+    @classmethod
+    def _check_K(cls, value):
+        for name, K in (value or {}).items():
+            a = np.asarray(K, dtype=float) if K else np.zeros(0)
+            if a.shape != (3, 3) or not np.isfinite(a).all() or a[0, 0] <= 0 or a[1, 1] <= 0:
+                raise ValueError(f"K of {name!r} must be a 3x3 intrinsics matrix with positive, "
+                                 "finite focal lengths")
+        return value
+
+
+class ExtendAdded(BaseModel):
+    name: str
+    model: int = Field(description="the reconstruction it joined")
+    inliers: int = Field(description="its pose's inliers (as /v1/localize)")
+    intrinsics_source: str
+    keypoints: int
+    observations: int = Field(description="existing 3D points it observes")
+    tracks_extended: int = Field(description="database keypoints its matches added to tracks")
+    points_added: int = Field(description="3D points triangulated through it")
+    observations_dropped: int = Field(description="observations beyond the reprojection "
+                                                  "limit after the refinement")
+    reprojection_error_px: dict[str, float | None] = Field(
+        description="its mean reprojection error before and after the refinement")
+    seconds: dict[str, float]
+
+
+class ExtendRefused(BaseModel):
+    name: str
+    reason: Literal["duplicate", "name_taken", "not_localized"]
+    message: str
+
+
+class MapExtendResponse(MapOut):
+    added: list[ExtendAdded]
+    refused: list[ExtendRefused] = Field(description="images not added, each with why")
+    points_added: int
+    reprojection_error_px: dict[str, float | None] = Field(
+        description="the reconstructions' mean reprojection error before and after")
+    extended: bool = Field(description="a new version was made (false: nothing was added)")
+    seconds: float
+
+
 class MapsResponse(BaseModel):
     maps: list[MapOut]
 

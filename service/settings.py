@@ -99,6 +99,15 @@ class Settings(BaseSettings):
                               description="choice: versions of a map kept (the current one and "
                                           "those POST /v1/maps/{id}/rollback goes back to); an "
                                           "upload past it drops the oldest")
+    map_extend_max_images: int = Field(16, ge=1, le=1000,
+                                       description="choice: images in one POST "
+                                                   "/v1/maps/{id}/images (each is localized, "
+                                                   "registered and refined: 2-6 s a 1536 px "
+                                                   "image on a CPU core)")
+    map_extend_deadline_s: float = Field(900.0, gt=0, le=86400,
+                                         description="choice: the deadline of one map "
+                                                     "extension (504 past it; the map stays "
+                                                     "as it was)")
     loaded_maps: int = Field(4, ge=1, le=256,
                              description="choice: maps a worker (replica) keeps loaded at once, "
                                          "least recently used out; a fountain-sized map takes "

@@ -5,6 +5,7 @@ over one duplex pipe: it sends ``("ready", info)`` once warmed up, then answers
 each job ``(op, payload)`` with ``("ok", result)`` or ``("error", error dict)``.
 Jobs: ``match`` (two decoded images + options), ``prepare`` (one image's cached
 products for an area method), ``localize`` (one query in a map: :mod:`service.localizers`),
+``extend`` (new images registered into a map, written as a new folder),
 ``stop``; :func:`build_pipeline` and :func:`run_job` are
 also what a replica of the Ray engine runs (:mod:`service.ray.deployments`).  Images arrive as uint8 numpy arrays
 (HxW or HxWx3 RGB); every coordinate sent back is in their pixels.
@@ -186,6 +187,9 @@ def run_job(pipeline, op: str, payload) -> tuple[str, dict]:
         elif op == "localize":
             from .localizers import run_localize
             out = run_localize(pipeline, payload, int(payload.get("loaded_maps", 4)))
+        elif op == "extend":
+            from .localizers import run_extend
+            out = run_extend(pipeline, payload)
         else:
             return ("error", {"code": "internal_error", "message": f"unknown job {op!r}",
                               "field": None, "status": 500})

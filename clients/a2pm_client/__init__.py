@@ -7,6 +7,7 @@
 ...     c.upload_map("maps/fountain")              # a map folder (packed here) or archive
 ...     loc = c.localize("query.jpg", map="fountain", K=K)
 ...     loc.localized, loc.R, loc.t, loc.qvec, loc.inliers
+...     c.extend_map("fountain", ["new1.jpg", "new2.jpg"], K=K).map.version
 
 Coordinates are pixels of the images as sent, x right, y down, the centre of the
 top-left pixel at (0, 0).
@@ -18,12 +19,13 @@ from ._errors import (A2PMClientError, APIError, Conflict, DeadlineExceeded, Inv
                       ServerError, TransportError, Unauthorized, UnsupportedMedia, WorkerDied)
 from ._images import png_bytes
 from ._maps import InvalidMap, pack_map
-from ._types import Area, ImageRef, LocalizeResult, MapInfo, MatchResult, Pose, ScreenedOut
+from ._types import (Area, ImageRef, LocalizeResult, MapExtension, MapInfo, MatchResult, Pose,
+                     ScreenedOut)
 
 __version__ = "0.1.0"
 
 __all__ = ["Client", "AsyncClient", "BaseClient", "DEFAULT_TIMEOUT", "MatchResult", "Pose", "Area", "ScreenedOut",
-           "ImageRef", "png_bytes", "MapInfo", "LocalizeResult", "pack_map", "InvalidMap",
+           "ImageRef", "png_bytes", "MapInfo", "MapExtension", "LocalizeResult", "pack_map", "InvalidMap",
            "InvalidArchive", "Conflict", "A2PMClientError", "TransportError", "APIError", "InvalidInput",
            "InvalidOption", "Unauthorized", "NotFound", "PayloadTooLarge", "UnsupportedMedia",
            "ServerError", "WorkerDied", "Overloaded", "NotReady", "DeadlineExceeded", "__version__"]

@@ -21,7 +21,7 @@ import numpy as np
 from ._errors import TransportError, error_from_response
 from ._images import to_bytes
 from ._maps import pack_map
-from ._types import ImageRef, LocalizeResult, MapInfo, MatchResult
+from ._types import ImageRef, LocalizeResult, MapExtension, MapInfo, MatchResult
 
 __all__ = ["BaseClient", "Client", "AsyncClient", "DEFAULT_TIMEOUT"]
 
@@ -80,6 +80,29 @@ class BaseClient:
         if opts:
             data["options"] = json.dumps(opts)
         return files, data
+
+    @staticmethod
+    def _extend_form(images, K, options: dict):
+        """The form of ``POST /v1/maps/{id}/images``: ``images`` a list (paths, bytes, arrays)
+        or a dict name -> image; ``K`` one 3x3 for all, or a dict name -> 3x3."""
+        items = list(images.items()) if isinstance(images, dict) else \
+            [(None, im) for im in images]
+        if not items:
+            raise ValueError("extend_map needs one image at least")
+        files, names = [], []
+        for i, (name, image) in enumerate(items):
+            default, blob = to_bytes(image)
+            name = name or (default if default not in ("image", "image.png") else
+                            f"image-{i}{'.png' if default.endswith('.png') else ''}")
+            files.append(("images", (name, blob, "application/octet-stream")))
+            names.append(name)
+        Ks = {}
+        if isinstance(K, dict):
+            Ks = {n: _matrix(k) for n, k in K.items()}
+        elif K is not None:
+            Ks = {n: _matrix(K) for n in names}
+        opts = {k: v for k, v in {**options, "K": Ks or None}.items() if v is not None}
+        return files, ({"options": json.dumps(opts)} if opts else {})
 
     @staticmethod
     def _archive(path):
@@ -197,6 +220,16 @@ class Client(BaseClient):
 
     def get_map(self, id: str) -> MapInfo:
         return MapInfo.from_json(self._request("GET", f"/v1/maps/{id}"))
+
+    def extend_map(self, id: str, images, K=None, **options) -> MapExtension:
+        """Add ``images`` (a list of paths, bytes or arrays, or a dict name -> image) to map
+        ``id``: each localized, registered and refined into a new version of the map.  ``K``:
+        one 3x3 for all, or a dict name -> 3x3 (else EXIF, else estimated); ``options``: k,
+        min_inliers, max_error_px (ExtendOptions).  Images not added are in ``refused`` with
+        why; Conflict (409) while another extension of the map runs."""
+        files, data = self._extend_form(images, K, options)
+        return MapExtension.from_json(self._request("POST", f"/v1/maps/{id}/images",
+                                                    files=files, data=data))
 
     def rollback_map(self, id: str) -> MapInfo:
         """Serve the map's version before the current one again (A2PMError 409: none kept)."""
@@ -365,6 +398,11 @@ class AsyncClient(BaseClient):
 
     async def get_map(self, id: str) -> MapInfo:
         return MapInfo.from_json(await self._request("GET", f"/v1/maps/{id}"))
+
+    async def extend_map(self, id: str, images, K=None, **options) -> MapExtension:
+        files, data = self._extend_form(images, K, options)
+        return MapExtension.from_json(await self._request("POST", f"/v1/maps/{id}/images",
+                                                          files=files, data=data))
 
     async def rollback_map(self, id: str) -> MapInfo:
         return MapInfo.from_json(await self._request("POST", f"/v1/maps/{id}/rollback"))

@@ -156,6 +156,34 @@ class MapInfo:
 
 
 @dataclass(frozen=True)
+class MapExtension:
+    """``POST /v1/maps/{id}/images``'s answer: ``map`` (the map now: its new ``version`` when
+    ``extended``), ``added`` (per image: name, model, inliers, observations, points_added,
+    reprojection_error_px before / after, ...), ``refused`` (per image: name, ``reason``
+    duplicate / name_taken / not_localized, message), ``points_added``,
+    ``reprojection_error_px`` (the reconstructions' mean, before / after), ``seconds``."""
+
+    map: MapInfo
+    added: tuple
+    refused: tuple
+    points_added: int
+    reprojection_error_px: dict
+    extended: bool
+    seconds: float
+
+    @property
+    def added_names(self) -> list[str]:
+        return [a["name"] for a in self.added]
+
+    @classmethod
+    def from_json(cls, d: dict) -> "MapExtension":
+        return cls(MapInfo.from_json(d), tuple(d.get("added") or ()),
+                   tuple(d.get("refused") or ()), int(d.get("points_added", 0)),
+                   dict(d.get("reprojection_error_px") or {}), bool(d.get("extended")),
+                   float(d.get("seconds", 0.0)))
+
+
+@dataclass(frozen=True)
 class LocalizeResult:
     """``POST /v1/localize``'s answer.  ``localized``: whether a pose was found (else
     ``reason`` says why, and ``R``, ``t``, ``qvec`` are None).  ``R`` (3x3), ``t`` (3):

@@ -74,6 +74,11 @@ class Matcher:
         ingress resolved: shared storage across machines) once and keeps it."""
         return await self._job("localize", payload)
 
+    async def extend(self, payload: dict):
+        """New images registered into a map (the grown copy written beside the maps, on the
+        shared storage; the ingress makes it the map's new version)."""
+        return await self._job("extend", payload)
+
 
 @serve.deployment(name=INGRESS)
 @serve.ingress()

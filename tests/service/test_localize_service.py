@@ -22,27 +22,16 @@ from a2pm.cache import Cache
 from a2pm.geometry import rotation_error_deg
 from a2pm.localize import Map, build, pack
 from a2pm.pipeline import Pipeline
-from a2pm.sfm._io import read_camera_lines
 from a2pm.sfm.reconstruction import umeyama
 from a2pm_client import (AsyncClient, Client, InvalidArchive, InvalidOption, LocalizeResult,
                          MapInfo, NotFound, pack_map)
-from service_helpers import CHEAP, png, start_engine
+from service_helpers import CHEAP, http_fixture, png, start_engine
 
 QUERIES = ("0001.jpg", "0003.jpg", "0005.jpg")
 CONF = {"sfm": {"matcher": "sift", "size": 512}}  # choice: the cheapest map that localizes
 MAX_MAP_BYTES = 6_000_000  # the map packs to ~2.2 MB; a 7 MB upload is over the limit
 # SIFT at 512 px, 4 database images: ~100 3D points; the truth is fountain's, 14.8 m across
 POSITION_BOUND_M, ROTATION_BOUND_DEG = 0.1, 1.0
-
-
-@pytest.fixture(scope="session")
-def fountain(data_dir) -> Path:
-    return data_dir / "sfm" / "fountain-P11"
-
-
-@pytest.fixture(scope="session")
-def truth(fountain) -> dict:
-    return {p.name: cam for p, cam in read_camera_lines(fountain / "cameras.jsonl").items()}
 
 
 @pytest.fixture(scope="session")
@@ -90,10 +79,7 @@ def server(request, tmp_path_factory, maps_dir):
     s.stop()
 
 
-@pytest.fixture(scope="module")
-def http(server):
-    with httpx.Client(base_url=server.url, timeout=300) as c:
-        yield c
+http = http_fixture(timeout=300)
 
 
 @pytest.fixture(scope="module")

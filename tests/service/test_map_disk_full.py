@@ -8,7 +8,8 @@ against) and nothing half-written stays in the maps dir.  Two ways to fill the d
   permitted), the free-disk check off, made full between two uploads by remounting it
   smaller: no inode left (unpacking fails creating a file: the kernel's ENOSPC), no byte
   left past the upload's copy (the check, at 0 bytes, refuses the block that would not
-  fit), and no room even for the upload's copy (xfail: the route's copy answers 500 today).
+  fit), and no room even for the upload's copy (the route's own check, or ENOSPC while it
+  copies: 507 too).
 
 The map is test_localize_service's (the fountain-P11 SIFT map, its fixtures imported)."""
 
@@ -24,7 +25,7 @@ import httpx
 import pytest
 
 from service_helpers import CHEAP, start_server
-from test_localize_service import archive, built, fountain, truth, variant  # noqa: F401 (fixtures)
+from test_localize_service import archive, built, variant  # noqa: F401 (fixtures)
 
 QUERY = "0001.jpg"
 
@@ -176,8 +177,6 @@ def test_no_byte_left_past_the_uploads_copy_is_507_no_space_and_the_old_map_stay
         remount(small_disk, size="64m")
 
 
-@pytest.mark.xfail(strict=True, reason="service/map_routes.py copies the upload into the maps "
-                   "dir before any check, and an ENOSPC there answers 500 internal_error")
 def test_no_byte_left_for_the_uploads_copy_is_507_no_space_and_the_old_map_stays(
         on_small_disk, small_disk, variant, fountain, truth):  # noqa: F811
     http, first, used = on_small_disk
