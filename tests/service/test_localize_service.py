@@ -391,7 +391,8 @@ def test_sdk_async(server, uploaded, archive, fountain, truth):
 
 def test_ray_engine_serves_the_same_maps_dir(request, tmp_path_factory, maps_dir, uploaded,
                                              fountain, truth, archive, variant):
-    """The Ray replicas read the maps dir the embedded service wrote (shared storage)."""
+    """The Ray replicas read the maps dir the embedded service wrote (shared storage), see
+    each new version (a rollback, an extension run on a replica)."""
     app = start_engine("ray", request, tmp_path_factory, workers=1, env=_env(maps_dir))
     try:
         with httpx.Client(base_url=app.url, timeout=300) as http:
@@ -409,8 +410,17 @@ def test_ray_engine_serves_the_same_maps_dir(request, tmp_path_factory, maps_dir
             q = _localize(http, fountain, "0003.jpg", map_id="ray-map",
                           K=truth["0003.jpg"].K.tolist())
             assert q.status_code == 200 and q.json()["checksum"] == r.json()["checksum"]
+            # an extension runs on a matcher replica; the replicas then serve the new version
+            grown = http.post("/v1/maps/ray-map/images", files=[("images", (
+                "0001.jpg", (fountain / "images" / "0001.jpg").read_bytes()))], data={
+                "options": json.dumps({"K": {"0001.jpg": truth["0001.jpg"].K.tolist()}})})
+            assert grown.status_code == 200 and grown.json()["extended"], grown.text
+            assert grown.json()["version"] == 3 and grown.json()["images"] == 5
+            q = _localize(http, fountain, "0003.jpg", map_id="ray-map",
+                          K=truth["0003.jpg"].K.tolist())
+            assert q.status_code == 200 and q.json()["checksum"] == grown.json()["checksum"]
             assert http.request("DELETE", "/v1/maps/ray-map").status_code == 200
-            assert 'a2pm_localizations_total{result="localized"} 2.0' in \
+            assert 'a2pm_localizations_total{result="localized"} 3.0' in \
                 http.get("/metrics").text
     finally:
         app.stop()
