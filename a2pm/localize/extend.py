@@ -10,12 +10,12 @@ Each new image, in the order given, is
 3. registered in the reconstruction it localized in: its keypoints are its matched points
    merged on the map's grid (:mod:`a2pm.sfm.merge`), each keypoint whose match lands
    (``radius_px``) on a database keypoint with a 3D point observes that point when it
-   reprojects within ``max_reprojection_px`` (one keypoint per point), and that point's
+   reprojects within ``max_reprojection_px`` (2 px; one keypoint per point), and that point's
    track takes the database keypoints matched to the same keypoint that had no 3D point;
 4. given new 3D points: a keypoint matched to database keypoints without a 3D point is
    triangulated from all those views (kept when in front of every camera, within
    ``max_reprojection_px`` in every view, and seen under ``min_triangulation_angle_deg``
-   at least: COLMAP's 4 px and 1.5 deg);
+   at least: COLMAP's 1.5 deg);
 5. refined: a bundle adjustment of its pose and of every 3D point it observes (each
    point's whole track in the residuals); the database cameras stay fixed, so the map's
    frame, and every pose a client was given in it, does not move; observations beyond
@@ -56,16 +56,19 @@ default_conf = {
     # overrides of a2pm.localize.localize.default_conf for the registration's localization
     # (the same matcher, size, k and thresholds as a query gets by default)
     "localize": {},
-    # COLMAP's filter_max_reproj_error (4 px): an observation, a track's new element or a
-    # new point's view further than this from its projection is not added (or dropped)
-    "max_reprojection_px": 4.0,
+    # an observation, a track's new element or a new point's view further than this from its
+    # projection is not added (or dropped).  Choice, measured (docs/localization.md, "Maps
+    # that grow"): half COLMAP's filter_max_reproj_error (4 px); fountain-P11 extended eight
+    # times ends at 0.31 px mean error and 2.05 mm median camera error with 2 px, 0.38 px and
+    # 2.45 mm with 4 px (built from scratch: 0.39 px, 2.74 mm)
+    "max_reprojection_px": 2.0,
     # COLMAP's min_tri_angle (1.5 deg): a new point seen under a smaller angle is too deep
     # to place
     "min_triangulation_angle_deg": 1.5,
     "refine": True,  # the bundle adjustment of step 5
     # after the last image: one adjustment of the new images, every database image sharing
     # points with them and those points, the map's first two images fixed (its frame and
-    # scale stay).  Choice, measured (docs/localization.md, "Maps that grow"): the queries'
+    # scale stay).  Choice, measured at 4 px (docs/localization.md, "Maps that grow"): the queries'
     # rotation errors through the alignment go from 1.21-1.48x a rebuilt map's to
     # 0.96-1.38x, their positions and the reprojection error do not change
     "refine_region": True,
@@ -314,22 +317,25 @@ class _Registration:
 
     @staticmethod
     def _filter_image(rec, iid: int, thr: float) -> int:
-        """Drop the observations of the new image's points that reproject beyond ``thr``."""
+        """Drop the observations of the new image's points that reproject beyond ``thr``
+        (every element of their tracks, judged per image at once)."""
         _, pids = _observations_of(rec, iid)
-        dropped = 0
+        rows: dict[int, list[tuple[int, int]]] = {}  # image -> (point, keypoint)
         for pid in pids:
-            if not rec.exists_point3D(pid):
-                continue
-            p = rec.points3D[pid]
-            bad = []
-            for e in p.track.elements:
-                xy = np.array([rec.images[e.image_id].points2D[e.point2D_idx].xy])
-                if _errors(rec, e.image_id, p.xyz[None], xy)[0] > thr:
-                    bad.append((e.image_id, e.point2D_idx))
-            for image_id, idx in bad:
-                if rec.exists_point3D(pid):
-                    rec.delete_observation(image_id, idx)
-                    dropped += 1
+            for e in rec.points3D[pid].track.elements:
+                rows.setdefault(e.image_id, []).append((pid, e.point2D_idx))
+        bad = []
+        for image_id, obs in rows.items():
+            im = rec.images[image_id]
+            X = np.array([rec.points3D[p].xyz for p, _ in obs])
+            xy = np.array([im.points2D[j].xy for _, j in obs])
+            err = _errors(rec, image_id, X, xy)
+            bad += [(image_id, j, p) for (p, j), e in zip(obs, err) if not e <= thr]
+        dropped = 0
+        for image_id, j, pid in bad:
+            if rec.exists_point3D(pid) and rec.images[image_id].points2D[j].has_point3D():
+                rec.delete_observation(image_id, j)
+                dropped += 1
         return dropped
 
 

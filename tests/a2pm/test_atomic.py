@@ -33,6 +33,41 @@ def test_a_folder_replaces_the_old_folder_whole(tmp_path):
     assert sorted(p.name for p in target.iterdir()) == ["new"]
 
 
+def test_a_folder_is_swapped_in_one_step_so_it_is_never_missing(tmp_path):
+    """On Linux the new folder and the old trade places in one renameat2(RENAME_EXCHANGE):
+    a reader polling the target never finds it missing while it is replaced."""
+    import threading
+
+    from a2pm.atomic import _exchange
+    a, b = tmp_path / "a", tmp_path / "b"
+    a.mkdir(), b.mkdir()
+    (a / "x").write_text("a"), (b / "x").write_text("b")
+    if not _exchange(a, b):
+        pytest.skip("no renameat2(RENAME_EXCHANGE) here: the two-step replace is used")
+    assert (a / "x").read_text() == "b" and (b / "x").read_text() == "a"
+    target = tmp_path / "map"
+    target.mkdir()
+    (target / "v").write_text("0")
+    missing, stop = [], threading.Event()
+
+    def watch():
+        while not stop.is_set():
+            if not (target / "v").exists():
+                missing.append(1)
+    t = threading.Thread(target=watch)
+    t.start()
+    try:
+        for i in range(1, 30):
+            with atomic_path(target, sync=False) as tmp:
+                tmp.mkdir()
+                (tmp / "v").write_text(str(i))
+    finally:
+        stop.set()
+        t.join()
+    assert (target / "v").read_text() == "29" and not missing
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(TMP_PREFIX)]
+
+
 def test_strict_json_and_permissions(tmp_path):
     doc = {"x": float("nan"), "y": [np.float32(1.5), float("inf")], "z": np.int64(3)}
     assert json_safe(doc) == {"x": None, "y": [1.5, None], "z": 3}
