@@ -395,7 +395,7 @@ def extend(map_path: str | os.PathLike, images: Sequence[NewImage], out: str | o
              for rel, entry in the_map.manifest["files"].items() if rel.startswith("images/")}
     names = set(the_map.names)
     before = [_model_error(rec) for rec in the_map.models]
-    added, refused, pending, seen = [], [], [], {}
+    added, refused, pending, seen, decoded = [], [], [], {}, {}
     for im in images:
         digest = _digest(im.data)
         if digest in known or digest in seen:
@@ -407,7 +407,8 @@ def extend(map_path: str | os.PathLike, images: Sequence[NewImage], out: str | o
                             "message": f"{im.name}: the map has an image of this name; "
                                        "rename it"})
         else:
-            decode_image(im.data, field=f"images ({im.name})")  # a non-image: the whole call
+            # decoded once (a non-image fails the whole call before any work)
+            decoded[im.name] = decode_image(im.data, field=f"images ({im.name})")
             seen[digest] = im.name
             pending.append(im)
     from tqdm.auto import tqdm
@@ -416,7 +417,7 @@ def extend(map_path: str | os.PathLike, images: Sequence[NewImage], out: str | o
     for attempt in range(2 if conf["retry"] else 1):
         failed, done = [], len(added)
         for im in pending:
-            row = _add_one(loc, im, conf)
+            row = _add_one(loc, im, decoded[im.name], conf)
             if row["localized"]:
                 added.append(row)
                 bar.update(1)
@@ -457,11 +458,11 @@ def _mean(errors, the_map) -> float | None:
     return round(sum(e * n for e, n in pairs) / total, 4) if total else None
 
 
-def _add_one(loc, im: NewImage, conf: Mapping) -> dict:
+def _add_one(loc, im: NewImage, img: np.ndarray, conf: Mapping) -> dict:
     """Localize ``im`` against the map as it stands and register it (steps 2 to 6)."""
     from ..image_io import resize_longer
     t0 = time.perf_counter()
-    q = loc._query(im.data, K=im.K)
+    q = loc._query(img, K=im.K, exif=im.data)
     ans = loc._answer(q)
     if not ans["localized"]:
         return {"localized": False, "why": ans["reason"]}
@@ -471,7 +472,6 @@ def _add_one(loc, im: NewImage, conf: Mapping) -> dict:
     kps, links = reg.keypoints(q["shape"], int(loc.conf["size"]), q["names"], q["matches"])
     row = reg.add(im.name, np.asarray(ans["K"]), ans["intrinsics_source"], ans["cam_from_world"],
                   kps, links)
-    img = loc._read(im.data)[0]
     small = resize_longer(img, int(the_map.index.features["size"]))[0]
     feats = {k: np.asarray(v) for k, v in loc.retrieval_matcher.features(small).items()}
     the_map.grow(im.name, model, img, the_map.index.describe(feats["descriptors"]))
@@ -522,7 +522,9 @@ def _write(the_map: Map, out: Path, sources: Mapping[str, NewImage], added: list
         manifest.update(
             images=sorted(keypoints),
             models=[_model_summary(m, rec) for m, rec in enumerate(the_map.models)],
-            modified=now, files=_manifest_files(staging))
+            modified=now, files=_manifest_files(staging, reuse={
+                rel: entry for rel, entry in manifest["files"].items()
+                if rel.startswith("images/")}))  # linked to the old, checked at load
         manifest.setdefault("extensions", []).append({
             "time": now, "images_added": new_names,
             "points_added": int(sum(r["points_added"] for r in added)),

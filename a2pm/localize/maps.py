@@ -148,12 +148,17 @@ def _write_features(path: Path, features: Mapping[str, Mapping], meta: dict) -> 
                 g.create_dataset(key, data=np.asarray(value))
 
 
-def _manifest_files(root: Path) -> dict:
-    files = {}
+def _manifest_files(root: Path, reuse: Mapping[str, dict] | None = None) -> dict:
+    """Every file's size and sha256; ``reuse``: entries known already (files linked to ones
+    just checked), taken as they are when the size agrees."""
+    files, reuse = {}, reuse or {}
     for p in sorted(root.rglob("*")):
         if p.is_file() and p.name != MANIFEST:
             rel = p.relative_to(root).as_posix()
-            files[rel] = {"bytes": p.stat().st_size, "sha256": sha256_file(p)}
+            size = p.stat().st_size
+            known = reuse.get(rel)
+            files[rel] = dict(known) if known and known.get("bytes") == size else \
+                {"bytes": size, "sha256": sha256_file(p)}
     return files
 
 
