@@ -174,14 +174,15 @@ async def extend_map(request: Request, map_id: str):
     if not files:
         raise InvalidInput("send one or more images in the field 'images'", field="images")
     opts = _parse_options(form.get("options"), settings, ExtendOptions)
+    from a2pm.errors import InputError
+    from a2pm.localize.maps import check_name
     images, names = [], set()
     for i, f in enumerate(files):
         field = f"images[{i}]"
         name = (f.filename or "").strip()
         try:
-            from a2pm.localize.maps import check_name
             check_name(name, field=field)
-        except Exception:  # noqa: BLE001 - an unsafe or missing name
+        except InputError:  # an unsafe or missing name
             raise InvalidInput(f"{field}: the file name {name!r} cannot name a map image "
                                "(a relative path without '..')", field=field) from None
         if name in names:
