@@ -146,6 +146,8 @@ def test_refused_images_and_bad_requests_change_nothing(http, archive, fountain,
     wrong_k = _extend(http, "refusals", [_image(fountain, "0001.jpg")],
                       K={"other.jpg": np.eye(3).tolist()})
     assert wrong_k.status_code == 422 and wrong_k.json()["error"]["field"] == "options.K"
+    unsafe = _extend(http, "refusals", [("../up.jpg", _image(fountain, "0001.jpg")[1])])
+    assert unsafe.status_code == 400 and unsafe.json()["error"]["field"] == "images[0]"
     many = _extend(http, "refusals", [(f"{i}.png", png(texture(seed=i))) for i in range(5)])
     assert many.status_code == 400 and many.json()["error"]["field"] == "images"
     assert http.get("/v1/maps/refusals").json()["checksum"] == v1["checksum"]
