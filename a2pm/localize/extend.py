@@ -156,7 +156,7 @@ class _Registration:
         self.conf, self.radius = conf, radius_px
         self.ids = {im.name: im.image_id for im in self.rec.images.values() if im.has_pose}
 
-    def keypoints(self, shape, size: int, names, matches):
+    def keypoints(self, size: int, names, matches):
         """The new image's keypoints (ours: the top-left pixel's centre at 0) and per
         matched database image its (keypoint, database keypoint, confidence) links."""
         from ..sfm.merge import _cells, one_to_one
@@ -164,7 +164,7 @@ class _Registration:
         pts = [np.asarray(matches[n].points0, np.float64).reshape(-1, 2) for n in names]
         if not pts:
             return np.zeros((0, 2)), {}
-        scale = size / max(shape[:2])
+        scale = size / max(self.shape)
         kps, inverse = _cells(np.concatenate(pts), float(self.map.settings.get("grid_px", 1.0))
                               / scale)
         links, start = {}, 0
@@ -187,17 +187,10 @@ class _Registration:
         import pycolmap
         rec, conf = self.rec, self.conf
         thr = float(conf["max_reprojection_px"])
-        h_w = self.shape
+        from .localize import colmap_camera
         cid = max(rec.cameras) + 1 if rec.num_cameras() else 1
-        if source == "inferred":
-            cam = pycolmap.Camera.create_from_model_name(cid, "SIMPLE_PINHOLE", float(K[0, 0]),
-                                                         h_w[1], h_w[0])
-            cam.params = [K[0, 0], K[0, 2] + COLMAP_OFFSET, K[1, 2] + COLMAP_OFFSET]
-        else:
-            cam = pycolmap.Camera.create_from_model_name(cid, "PINHOLE", float(K[0, 0]),
-                                                         h_w[1], h_w[0])
-            cam.params = [K[0, 0], K[1, 1], K[0, 2] + COLMAP_OFFSET, K[1, 2] + COLMAP_OFFSET]
-        rec.add_camera_with_trivial_rig(cam)
+        rec.add_camera_with_trivial_rig(colmap_camera(K, source, self.shape[1], self.shape[0],
+                                                      cid))
         iid = max(rec.images) + 1 if rec.num_images() else 1
         image = pycolmap.Image(name=name, keypoints=kps + COLMAP_OFFSET, camera_id=cid,
                                image_id=iid)
@@ -469,7 +462,7 @@ def _add_one(loc, im: NewImage, img: np.ndarray, conf: Mapping) -> dict:
     the_map = loc.map
     model = int(ans["model"])
     reg = _Registration(the_map, model, conf, float(loc.conf["radius_px"]), q["shape"])
-    kps, links = reg.keypoints(q["shape"], int(loc.conf["size"]), q["names"], q["matches"])
+    kps, links = reg.keypoints(int(loc.conf["size"]), q["names"], q["matches"])
     row = reg.add(im.name, np.asarray(ans["K"]), ans["intrinsics_source"], ans["cam_from_world"],
                   kps, links)
     small = resize_longer(img, int(the_map.index.features["size"]))[0]

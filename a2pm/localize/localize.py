@@ -198,6 +198,22 @@ class _Timer:
             self.timings[stage] += time.perf_counter() - t0
 
 
+def colmap_camera(K: np.ndarray, source: str, width: int, height: int, camera_id: int = 0):
+    """The pycolmap camera of intrinsics ``K`` (ours: the top-left pixel's centre at 0):
+    SIMPLE_PINHOLE when ``source`` is "inferred" (one focal length, to be refined), else
+    PINHOLE; COLMAP's principal point is ours + 0.5."""
+    import pycolmap
+    if source == "inferred":
+        cam = pycolmap.Camera.create_from_model_name(camera_id, "SIMPLE_PINHOLE", float(K[0, 0]),
+                                                     width, height)
+        cam.params = [K[0, 0], K[0, 2] + 0.5, K[1, 2] + 0.5]
+    else:
+        cam = pycolmap.Camera.create_from_model_name(camera_id, "PINHOLE", float(K[0, 0]),
+                                                     width, height)
+        cam.params = [K[0, 0], K[1, 1], K[0, 2] + 0.5, K[1, 2] + 0.5]
+    return cam
+
+
 def _qvec(R: np.ndarray) -> list[float]:
     """Rotation matrix -> unit quaternion (w, x, y, z), w >= 0 (hloc / COLMAP order)."""
     import pycolmap
@@ -514,12 +530,7 @@ class Localizer:
             return None
         h, w = shape[:2]
         inferred = source == "inferred"
-        if inferred:
-            cam = pycolmap.Camera.create_from_model_name(0, "SIMPLE_PINHOLE", float(K[0, 0]), w, h)
-            cam.params = [K[0, 0], K[0, 2] + 0.5, K[1, 2] + 0.5]
-        else:
-            cam = pycolmap.Camera.create_from_model_name(0, "PINHOLE", float(K[0, 0]), w, h)
-            cam.params = [K[0, 0], K[1, 1], K[0, 2] + 0.5, K[1, 2] + 0.5]
+        cam = colmap_camera(K, source, w, h)
         est = pycolmap.AbsolutePoseEstimationOptions()
         est.estimate_focal_length = inferred
         est.ransac.max_error = float(max_error)
