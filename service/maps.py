@@ -162,14 +162,17 @@ class MapRegistry:
         if isinstance(map_id, str) and MAP_ID.match(map_id):
             p = self.root / map_id
             if p.is_dir():
-                s = self._summary(map_id, Path(os.path.realpath(p)))
+                folder = Path(os.path.realpath(p))
+                s = self._summary(map_id, folder)
                 if s is not None:
+                    # the version by its folder (not "the last one": a change landing between
+                    # reading the link and the history must not relabel this version)
                     h = History.load(self.root / STORE, map_id)
-                    current = h.current if h.current and h.current["checksum"] == \
-                        s["checksum"] else None
-                    s["version"] = current["version"] if current else 1
+                    entry = next((v for v in reversed(h.versions) if v["dir"] == folder.name
+                                  and v["checksum"] == s["checksum"]), None)
+                    s["version"] = entry["version"] if entry else 1
                     if history:
-                        s["history"] = h.public() if current else []
+                        s["history"] = h.public() if entry else []
                     return s
         raise NotFound(f"{field}: no map has the id {map_id!r} (GET /v1/maps lists them; "
                        "upload one with POST /v1/maps)", field=field)
@@ -251,12 +254,13 @@ class MapRegistry:
             history = History.load(store, map_id)
             self._adopt(link, history)
             self._point(link, version)
-            _, dropped = history.add(version.name, checksum, _image_names(version), "upload",
+            entry, dropped = history.add(version.name, checksum, _image_names(version), "upload",
                                      self.keep_versions)
             history.save()
         for folder in dropped:
             self._remove_later(store / folder)
-        return self.get(map_id, field="id"), replaced
+        # this upload's version, even when another change of the id landed right after it
+        return {**self._summary(map_id, version), "version": entry["version"]}, replaced
 
     def _point(self, link: Path, folder: Path) -> None:
         """Make the entry ``link`` point at ``folder``, atomically: a reader sees the old
@@ -360,15 +364,17 @@ class MapRegistry:
                 history = History.load(store, map_id)
                 self._adopt(link, history)
                 self._point(link, version)
-                _, dropped = history.add(version.name, checksum, _image_names(version), source,
-                                         self.keep_versions)
+                entry, dropped = history.add(version.name, checksum, _image_names(version),
+                                             source, self.keep_versions)
                 history.save()
+                made = {**self._summary(map_id, version), "version": entry["version"],
+                        "history": history.public()}
         finally:
             if folder.exists():
                 shutil.rmtree(folder, ignore_errors=True)
         for old in dropped:
             self._remove_later(store / old)
-        return self.get(map_id, history=True)
+        return made
 
     def _detach(self, link: Path) -> Path | None:
         """What the entry ``link`` points at now, so it can be removed once replaced; a
