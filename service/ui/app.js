@@ -81,8 +81,11 @@
     select.replaceChildren(...values.map((v) => new Option(v, v, false, v === chosen)));
   }
 
+  // document.body.dataset.info: "loading", then "ready" once every choice is filled (or
+  // "error"): what a script driving the page waits for before choosing
   async function loadInfo() {
     setStatus("reading /v1/info ...");
+    document.body.dataset.info = "loading";
     try {
       const info = await api("GET", "/v1/info");
       state.info = info;
@@ -96,9 +99,11 @@
       if (info.auth) $("key-note").textContent = "Key accepted (kept in this tab only).";
       showError(null);
       setStatus("");
+      document.body.dataset.info = "ready";
     } catch (err) {
       setStatus("");
       showError(err);
+      document.body.dataset.info = "error";
     }
   }
 

@@ -125,7 +125,14 @@ def open_page(driver, server, key: str | None = KEY):
         driver.execute_script("sessionStorage.setItem('a2pm.apiKey', arguments[0])", key)
     driver.refresh()
     if key is not None:
-        wait(driver, lambda d: by_id(d, "matcher").get_attribute("value"), 30, "the choices")
+        choices_loaded(driver)
+
+
+def choices_loaded(driver, timeout: float = 30.0) -> None:
+    """Wait until the page has read /v1/info and the schema and filled every choice (the
+    matcher's list is filled before the area's, which waits for the schema)."""
+    wait(driver, lambda d: d.execute_script("return document.body.dataset.info") == "ready",
+         timeout, "the choices")
 
 
 def choose(driver, area: str, size, files=None, ids=None):
@@ -223,7 +230,7 @@ def test_api_key_typed_once_and_kept_for_the_tab(browser, server, http):
     wait(browser, lambda d: by_id(d, "error-message").text == refused, 30, "the 401 again")
     by_id(browser, "api-key").send_keys(KEY)
     by_id(browser, "key-save").click()
-    wait(browser, lambda d: by_id(d, "matcher").get_attribute("value"), 30, "the choices")
+    choices_loaded(browser)
     assert not by_id(browser, "error").is_displayed()
     info = http.get("/v1/info").json()
     offered = browser.execute_script(
@@ -233,7 +240,7 @@ def test_api_key_typed_once_and_kept_for_the_tab(browser, server, http):
     assert set(info["area_methods"]) <= set(offered[1])
     assert by_id(browser, "size").get_attribute("value") == str(info["defaults"]["size"])
     browser.refresh()  # the same tab: the key is kept, not asked again
-    wait(browser, lambda d: by_id(d, "matcher").get_attribute("value"), 30, "the choices")
+    choices_loaded(browser)
     assert not by_id(browser, "error").is_displayed()
     assert browser.execute_script("return sessionStorage.getItem('a2pm.apiKey')") == KEY
 
@@ -243,8 +250,11 @@ def test_drawn_matches_are_the_apis(browser, server, http, pair):
     choose(browser, "none", SIZE, files=pair)
     seen = run_match(browser)
     assert seen["state"] == "done", by_id(browser, "error-message").text
-    ids = page_ids(browser)
-    assert len(ids) == 2
+    # the ids in the page's request order (the list of uploads is in the order they finished:
+    # the page sends both at once, and under load image 1's may come back first)
+    answer = page_answer(browser)
+    ids = [answer["image0"]["id"], answer["image1"]["id"]]
+    assert sorted(page_ids(browser)) == sorted(ids)
     api = api_match(http, ids, {"matcher": MATCHER, "area": "none", "size": SIZE}).json()
     n = api["matches"]["count"]
     assert n > 50
